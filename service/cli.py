@@ -1,0 +1,61 @@
+"""``reachcast serve``: run the HTTP service with uvicorn.
+
+``add_serve_parser(subparsers)`` adds the sub-command to the project's ``reachcast`` parser and
+``run_serve(args)`` runs it; ``main(argv)`` is a standalone entry point for the same thing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+GRACEFUL_SHUTDOWN_S = 30  # on SIGTERM, requests in flight get this long to finish
+
+
+def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    parser = subparsers.add_parser(
+        "serve", help="serve the HTTP API",
+        description="Serve the reachcast HTTP API (other settings: REACHCAST_* variables).")
+    parser.add_argument("--checkpoint", default=None,
+                        help="checkpoint path (default: $REACHCAST_CHECKPOINT, else the shipped checkpoint)")
+    parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    parser.add_argument("--log-level", default="info",
+                        choices=["critical", "error", "warning", "info", "debug"])
+    parser.set_defaults(func=run_serve)
+    return parser
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM; uvicorn then stops accepting and lets requests in flight finish."""
+    import uvicorn  # imported here: building the parser stays cheap
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    log_format = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+    logging.basicConfig(level=args.log_level.upper(), format=log_format)
+    try:
+        settings = Settings.from_env(checkpoint=args.checkpoint)
+    except ValueError as exc:
+        print(f"reachcast serve: {exc}", file=sys.stderr)
+        return 2
+    config = uvicorn.Config(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
+                            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, access_log=False)
+    server = uvicorn.Server(config)
+    server.run()
+    # uvicorn returns without raising when the lifespan fails (say, a bad checkpoint); report it.
+    return 0 if server.started else 3
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="reachcast")
+    add_serve_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""The loaded Forecaster behind the batcher: load, warm up, forecast, encode, decode.
+
+This is the only module that talks to ``model``. It maps the batcher's failures to problem documents:
+a full queue or a missed deadline is a 503 with Retry-After, a ``ValueError`` from the model (input
+that validation let through) is a 422, anything else is left to the 500 handler.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import secrets
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from model.forecaster import EncodeItem, Forecaster, SceneForecast, SceneRequest
+from service.batcher import Batcher, BatcherClosed, BatchStats, DeadlineExceeded, QueueFull, Timing
+from service.convert import ForecastInput, Spec
+from service.errors import ProblemError, field_error, invalid, overloaded
+from service.metrics import Metrics
+from service.settings import Settings
+
+logger = logging.getLogger("reachcast.service")
+
+
+@dataclass
+class ModelService:
+    settings: Settings
+    metrics: Metrics
+    forecaster: Forecaster | None = None
+    spec: Spec | None = None
+    batcher: Batcher | None = None
+    ready: bool = False
+    _info: dict[str, Any] = field(default_factory=dict)
+
+    async def start(self) -> None:
+        """Load the checkpoint (raises ``CheckpointError``), start the batcher, warm up in the background."""
+        s = self.settings
+        self.forecaster = await asyncio.to_thread(Forecaster.load, s.checkpoint)
+        info = self._info = dict(self.forecaster.info)  # fixed for the life of the process
+        self.spec = Spec.build(info, max_agents=s.max_agents, max_samples=s.max_samples,
+                               max_encode_tokens=s.max_encode_tokens)
+        self.batcher = Batcher(self.forecaster.forecast, max_batch_agents=s.max_batch_agents,
+                               max_wait_ms=s.max_wait_ms, max_queue=s.max_queue,
+                               on_batch=self._observe_batch, on_depth=self._observe_depth)
+        await self.batcher.start()
+        logger.info("loaded model %s %s (checkpoint sha256 %s)", info["name"], info["version"],
+                    info["checkpoint_sha256"][:12])
+
+    async def warm_up(self) -> None:
+        """One small forecast through the whole path; only then is the service ready."""
+        assert self.spec is not None
+        n = max(self.spec.obs_steps, self.spec.min_history)
+        history = np.stack([np.arange(n, dtype=np.float64) * self.spec.dt, np.zeros(n)], axis=1)
+        ctx = [np.zeros((n, self.spec.context_dim))] if self.spec.context_source == "caller" else None
+        inp = ForecastInput([history], ctx, 2, self.spec.default_tokens, self.spec.default_guidance_scale, 0)
+        if self.settings.warmup:
+            await self.forecast(inp)
+        self.ready = True
+        logger.info("warm-up done; ready")
+
+    async def stop(self) -> None:
+        self.ready = False
+        if self.batcher is not None:
+            await self.batcher.stop()
+
+    def info(self) -> dict[str, Any]:
+        assert self.forecaster is not None
+        s = self.settings
+        limits = {"max_agents": s.max_agents, "max_samples": s.max_samples,
+                  "max_body_bytes": s.max_body_bytes, "max_encode_tokens": s.max_encode_tokens}
+        return {**self._info, "limits": limits}
+
+    async def forecast(self, inp: ForecastInput) -> tuple[SceneForecast, Timing]:
+        request = SceneRequest(histories=inp.histories, num_samples=inp.num_samples,
+                               num_tokens=inp.num_tokens, guidance_scale=inp.guidance_scale,
+                               seed=inp.seed, contexts=inp.contexts)
+        batcher = self._batcher()
+        result, timing = await self._guarded(batcher.submit(request, len(inp.histories), self._timeout()))
+        _check_finite(result.trajectories, result.feasibility)
+        return result, timing
+
+    async def encode(self, items: list[dict[str, Any]]) -> list[Any]:
+        fc = self._forecaster()
+        batch = [EncodeItem(**kw) for kw in items]
+        results, _ = await self._guarded(self._batcher().call(lambda: fc.encode(batch), self._timeout()))
+        for r in results:
+            _check_finite(r.reconstruction)
+        return results
+
+    async def decode(self, histories: list[np.ndarray], tokens: list[np.ndarray]) -> list[np.ndarray]:
+        fc = self._forecaster()
+        call: Callable[[], list[np.ndarray]] = lambda: fc.decode(histories, tokens)  # noqa: E731
+        results, _ = await self._guarded(self._batcher().call(call, self._timeout()))
+        _check_finite(*results)
+        return results
+
+    async def _guarded(self, awaitable: Any) -> Any:
+        retry = self.settings.retry_after_s
+        try:
+            return await awaitable
+        except QueueFull as exc:
+            self.metrics.rejected.labels("queue_full").inc()
+            raise overloaded(f"the request queue is full ({exc}); retry later", retry) from None
+        except DeadlineExceeded as exc:
+            self.metrics.rejected.labels("deadline").inc()
+            raise ProblemError(503, f"deadline exceeded: {exc}", headers={"Retry-After": str(retry)},
+                               kind="deadline-exceeded") from None
+        except BatcherClosed:
+            raise overloaded("the service is shutting down", retry) from None
+        except ValueError as exc:
+            # Validation should have caught this; the model's message still names the problem.
+            raise invalid([field_error(["body"], str(exc))]) from None
+
+    def _timeout(self) -> float:
+        return self.settings.request_timeout_s
+
+    def _batcher(self) -> Batcher:
+        if self.batcher is None:
+            raise overloaded("the model is not loaded yet", self.settings.retry_after_s)
+        return self.batcher
+
+    def _forecaster(self) -> Forecaster:
+        if self.forecaster is None:
+            raise overloaded("the model is not loaded yet", self.settings.retry_after_s)
+        return self.forecaster
+
+    def _observe_batch(self, stats: BatchStats) -> None:
+        self.metrics.batch_requests.observe(stats.requests)
+        self.metrics.batch_agents.observe(stats.agents)
+        self.metrics.compute.observe(stats.seconds)
+
+    def _observe_depth(self, depth: int) -> None:
+        self.metrics.queue_depth.observe(depth)
+        self.metrics.queue_now.set(depth)
+
+
+def _check_finite(*arrays: np.ndarray) -> None:
+    # JSON cannot carry NaN; a model that produced one is a server fault, reported as such.
+    for a in arrays:
+        if not np.all(np.isfinite(a)):
+            raise RuntimeError("the model produced non-finite values")
+
+
+def draw_seed() -> int:
+    return secrets.randbits(63)

@@ -1,0 +1,66 @@
+"""The OpenAPI document, with the problem-document error responses of every operation.
+
+FastAPI documents only the 200 and its own 422 shape; the service answers errors as
+``application/problem+json``, so every operation gets those responses added here, pointing at one
+``Problem`` schema.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from service.errors import PROBLEM_JSON
+from service.schemas import Problem
+
+_DESCRIPTIONS = {
+    "400": "Bad request (for example an invalid Content-Length)",
+    "401": "Missing or wrong bearer token (only when the service has an API key)",
+    "413": "Body larger than limits.max_body_bytes",
+    "415": "Content-Type is not JSON",
+    "422": "Invalid input; `errors` names each offending field",
+    "500": "Internal error (no details are disclosed)",
+    "503": "Overloaded, past the request deadline, or not ready; see Retry-After",
+}
+
+
+def _errors_for(path: str, method: str) -> list[str]:
+    codes = ["500"]
+    if path.startswith("/v1/"):
+        codes += ["401", "503"]
+    if method in ("post", "put", "patch"):
+        codes += ["400", "413", "415", "422"]
+    if path == "/readyz":
+        codes.append("503")
+    return codes
+
+
+def _problem_response(code: str) -> dict[str, Any]:
+    content = {PROBLEM_JSON: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    out: dict[str, Any] = {"description": _DESCRIPTIONS[code], "content": content}
+    if code == "503":
+        out["headers"] = {"Retry-After": {"description": "seconds to wait before retrying",
+                                          "schema": {"type": "integer"}}}
+    return out
+
+
+def build_openapi(app: FastAPI) -> dict[str, Any]:
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    doc = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    problem = Problem.model_json_schema(ref_template="#/components/schemas/{model}")
+    schemas.update(problem.pop("$defs", {}))
+    schemas["Problem"] = problem
+    # FastAPI's default 422 models are replaced by the problem document.
+    schemas.pop("HTTPValidationError", None)
+    schemas.pop("ValidationError", None)
+    for path, ops in doc.get("paths", {}).items():
+        for method, op in ops.items():
+            responses = op.setdefault("responses", {})
+            for code in _errors_for(path, method):
+                responses[code] = _problem_response(code)
+    app.openapi_schema = doc
+    return doc

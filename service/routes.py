@@ -1,0 +1,83 @@
+"""Thin route handlers: validate (``service.convert``), call the model service, render the response."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response
+from fastapi.responses import JSONResponse
+
+from service.convert import decode_inputs, encode_inputs, forecast_input
+from service.deps import JsonBody, LoadedService, Service
+from service.errors import ProblemError
+from service.model_service import draw_seed
+from service.schemas import (
+    DecodeRequest,
+    DecodeResponse,
+    EncodeRequest,
+    EncodeResponse,
+    ForecastRequest,
+    ForecastResponse,
+    ModelInfoOut,
+    StatusOut,
+)
+
+health = APIRouter(tags=["health"])
+v1 = APIRouter(prefix="/v1", tags=["v1"])
+
+
+@health.get("/livez", response_model=StatusOut)
+async def livez() -> dict[str, str]:
+    return {"status": "ok"}
+
+
+@health.get("/readyz", response_model=StatusOut)
+async def readyz(svc: Service) -> dict[str, str]:
+    if not svc.ready:
+        raise ProblemError(503, "the model is loading or warming up", headers={"Retry-After": "1"},
+                           kind="not-ready")
+    return {"status": "ready"}
+
+
+@health.get("/metrics", response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+async def metrics(svc: Service) -> Response:
+    body, content_type = svc.metrics.render()
+    return Response(body, media_type=content_type)
+
+
+@v1.get("/model", response_model=ModelInfoOut)
+async def model_info(svc: LoadedService) -> JSONResponse:
+    return JSONResponse(svc.info())
+
+
+@v1.post("/forecast", response_model=ForecastResponse, dependencies=[JsonBody])
+async def forecast(body: ForecastRequest, svc: LoadedService) -> JSONResponse:
+    assert svc.spec is not None
+    seed = draw_seed() if body.seed is None else body.seed
+    result, timing = await svc.forecast(forecast_input(body, svc.spec, seed))
+    out = []
+    for a, agent in enumerate(body.agents):
+        item = {"id": agent.id, "trajectories": result.trajectories[a].tolist(),
+                "feasibility": result.feasibility[a].tolist()}
+        if body.return_tokens:
+            item["tokens"] = result.tokens[a].tolist()
+        out.append(item)
+    # Built by hand rather than through the response model: large float arrays serialise much faster.
+    timing_ms = {"queue": timing.queue_ms, "compute": timing.compute_ms}
+    return JSONResponse({"model_version": svc.info()["version"], "dt": svc.spec.dt, "seed": seed,
+                         "forecasts": out, "timing_ms": timing_ms})
+
+
+@v1.post("/encode", response_model=EncodeResponse, dependencies=[JsonBody])
+async def encode(body: EncodeRequest, svc: LoadedService) -> JSONResponse:
+    assert svc.spec is not None
+    results = await svc.encode(encode_inputs(body, svc.spec))
+    items = [{"tokens": r.tokens.tolist(), "reconstruction": r.reconstruction.tolist(),
+              "error_m": {"ade": float(r.ade), "fde": float(r.fde)}} for r in results]
+    return JSONResponse({"items": items})
+
+
+@v1.post("/decode", response_model=DecodeResponse, dependencies=[JsonBody])
+async def decode(body: DecodeRequest, svc: LoadedService) -> JSONResponse:
+    assert svc.spec is not None
+    histories, tokens = decode_inputs(body, svc.spec)
+    trajectories = await svc.decode(histories, tokens)
+    return JSONResponse({"items": [{"trajectory": t.tolist()} for t in trajectories]})

@@ -1,0 +1,177 @@
+"""Request and response models of API version 1 (see shared/API.md).
+
+Only the checks that do not depend on the loaded model live here (types, finiteness, coordinate bounds,
+list shapes); the model-dependent ones (min_history, context_dim, codebook_size, limits) are in
+``service.convert``. Request models forbid unknown fields so that a typo is a 422, not a silent default.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt
+
+COORD_LIMIT = 1e6  # meters; API.md rejects coordinates whose absolute value is above this
+TIME_LIMIT = 1e10  # seconds; covers Unix times and keeps time spans finite
+
+# Strict: numbers must be JSON numbers (not strings or booleans); ints are accepted as floats.
+Coord = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
+Point = Annotated[list[Coord], Field(min_length=2, max_length=2, description="[x, y] in meters")]
+Track = Annotated[list[Point], Field(min_length=1, description="points oldest first, dt apart")]
+Feature = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
+Time = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-TIME_LIMIT, le=TIME_LIMIT)]
+Token = Annotated[StrictInt, Field(ge=0, description="in [0, codebook_size)")]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class AgentIn(_Request):
+    id: Annotated[str, Field(min_length=1, max_length=128, description="unique within the request")]
+    history: Annotated[Track, Field(description=">= min_history points; only the last obs_steps are used")]
+    timestamps: Annotated[list[Time] | None, Field(
+        description="one per history point, strictly increasing; the history is resampled to dt")] = None
+    context: Annotated[list[list[Feature]] | None, Field(
+        description='only with context_source "caller": one context_dim vector per history point')] = None
+
+
+class ForecastRequest(_Request):
+    agents: Annotated[list[AgentIn], Field(min_length=1, description="1 .. limits.max_agents")]
+    num_samples: Annotated[StrictInt, Field(ge=1, description="1 .. limits.max_samples")] = 20
+    num_tokens: Annotated[StrictInt | None, Field(
+        ge=1, description="1 .. max_tokens; null: default_tokens")] = None
+    guidance_scale: Annotated[StrictFloat | None, Field(
+        ge=0, allow_inf_nan=False, description="0 turns guidance off; null: default_guidance_scale")] = None
+    seed: Annotated[StrictInt | None, Field(
+        ge=-(2**63), le=2**64 - 1, description="same seed, same response; null: a random seed")] = None
+    return_tokens: StrictBool = True
+
+
+class NeighborIn(_Request):
+    history: Track
+    future: Track
+
+
+class EncodeItemIn(_Request):
+    history: Annotated[Track, Field(description=">= min_history points: the starting state")]
+    future: Annotated[Track, Field(description="k * chunk_steps points after the history, dt apart")]
+    context: Annotated[list[list[Feature]] | None, Field(
+        description='only with context_source "caller": one context_dim vector per future point')] = None
+    neighbors: Annotated[list[NeighborIn] | None, Field(
+        description='only with context_source "neighbors": other agents over the same instants')] = None
+
+
+class EncodeRequest(_Request):
+    items: Annotated[list[EncodeItemIn], Field(min_length=1, description="1 .. limits.max_agents")]
+
+
+class DecodeItemIn(_Request):
+    history: Track
+    tokens: Annotated[list[Token], Field(min_length=1)]
+
+
+class DecodeRequest(_Request):
+    items: Annotated[list[DecodeItemIn], Field(min_length=1, description="1 .. limits.max_agents")]
+
+
+# ---------------------------------------------------------------- responses
+
+
+class StatusOut(BaseModel):
+    status: str
+
+
+class TimingOut(BaseModel):
+    queue: float
+    compute: float
+
+
+class AgentForecastOut(BaseModel):
+    id: str
+    trajectories: list[list[list[float]]]
+    tokens: list[list[int]] | None = None
+    feasibility: list[float]
+
+
+class ForecastResponse(BaseModel):
+    model_config = ConfigDict(protected_namespaces=())
+
+    model_version: str
+    dt: float
+    seed: int = Field(description="the seed used (drawn by the service when the request had none)")
+    forecasts: list[AgentForecastOut]
+    timing_ms: TimingOut
+
+
+class ErrorM(BaseModel):
+    ade: float
+    fde: float
+
+
+class EncodeItemOut(BaseModel):
+    tokens: list[int]
+    reconstruction: list[list[float]]
+    error_m: ErrorM
+
+
+class EncodeResponse(BaseModel):
+    items: list[EncodeItemOut]
+
+
+class DecodeItemOut(BaseModel):
+    trajectory: list[list[float]]
+
+
+class DecodeResponse(BaseModel):
+    items: list[DecodeItemOut]
+
+
+class ReachableSetOut(BaseModel):
+    v_max: float
+    a_max: float
+    omega_max: float
+
+
+class LimitsOut(BaseModel):
+    max_agents: int
+    max_samples: int
+    max_body_bytes: int
+
+
+class ModelInfoOut(BaseModel):
+    model_config = ConfigDict(extra="allow", protected_namespaces=())
+
+    name: str
+    version: str
+    checkpoint_sha256: str
+    dt: float
+    obs_steps: int
+    min_history: int
+    chunk_steps: int
+    max_tokens: int
+    default_tokens: int
+    codebook_size: int
+    context_dim: int
+    context_source: str
+    denoiser: str
+    diffusion_steps: int
+    default_guidance_scale: float
+    reachable_sets: list[ReachableSetOut]
+    limits: LimitsOut
+    metrics: dict[str, Any]
+
+
+class ProblemItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem document; every error response has this shape."""
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    errors: list[ProblemItem] | None = None
