@@ -1,0 +1,96 @@
+"""HTTP behaviour that holds before any model is loaded: problem documents, limits, auth, metrics.
+
+The app is used without its lifespan, so no checkpoint is loaded and model routes answer 503;
+everything with a model is in test_e2e_server.py.
+"""
+
+import json
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+
+PROBLEM = "application/problem+json"
+
+
+@pytest.fixture
+def client():
+    return TestClient(create_app(Settings(max_body_bytes=1000)), raise_server_exceptions=False)
+
+
+def assert_problem(response, status):
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"].startswith(PROBLEM)
+    body = response.json()
+    assert body["status"] == status
+    assert isinstance(body["type"], str) and isinstance(body["title"], str) and isinstance(body["detail"], str)
+    return body
+
+
+def test_livez_and_readyz_before_load(client):
+    assert client.get("/livez").json() == {"status": "ok"}
+    r = client.get("/readyz")
+    assert_problem(r, 503)
+    assert r.headers["retry-after"]
+
+
+def test_404_and_405_are_problem_documents(client):
+    assert_problem(client.get("/nope"), 404)
+    assert_problem(client.delete("/livez"), 405)
+
+
+def test_body_limit_by_content_length(client):
+    r = client.post("/v1/forecast", content=b"x" * 2000, headers={"content-type": "application/json"})
+    assert_problem(r, 413)
+
+
+def test_body_limit_counts_a_chunked_body(client):
+    def chunks():
+        for _ in range(20):
+            yield b"[" * 100
+
+    r = client.post("/v1/forecast", content=chunks(), headers={"content-type": "application/json"})
+    assert "content-length" not in r.request.headers
+    assert_problem(r, 413)
+
+
+def test_bad_content_length_is_400(client):
+    assert_problem(client.post("/v1/forecast", content=b"{}", headers={"content-length": "abc"}), 400)
+
+
+def test_model_routes_are_503_until_loaded(client):
+    assert_problem(client.get("/v1/model"), 503)
+
+
+def test_auth_when_a_key_is_set():
+    app = create_app(Settings(api_key="s3cret"))
+    c = TestClient(app, raise_server_exceptions=False)
+    r = c.get("/v1/model")
+    assert_problem(r, 401)
+    assert r.headers["www-authenticate"] == "Bearer"
+    assert_problem(c.get("/v1/model", headers={"Authorization": "Bearer wrong"}), 401)
+    assert_problem(c.get("/v1/model", headers={"Authorization": "Basic s3cret"}), 401)
+    assert_problem(c.get("/v1/model", headers={"Authorization": "Bearer s3cret"}), 503)  # past auth
+    assert c.get("/livez").status_code == 200
+    assert "s3cret" not in json.dumps(app.openapi())
+
+
+def test_metrics_count_requests(client):
+    client.get("/livez")
+    client.get("/nope")
+    text = client.get("/metrics").text
+    assert 'reachcast_http_requests_total{method="GET",route="/livez",status="200"}' in text
+    assert 'route="unmatched",status="404"' in text
+    assert "reachcast_queue_depth_bucket" in text and "reachcast_batch_agents_bucket" in text
+
+
+def test_openapi_describes_problem_responses(client):
+    doc = client.get("/openapi.json").json()
+    assert "Problem" in doc["components"]["schemas"]
+    op = doc["paths"]["/v1/forecast"]["post"]
+    for code in ("401", "413", "415", "422", "500", "503"):
+        assert PROBLEM in op["responses"][code]["content"], code
+    assert "HTTPValidationError" not in doc["components"]["schemas"]
+    assert "503" in doc["paths"]["/readyz"]["get"]["responses"]
