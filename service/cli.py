@@ -45,8 +45,10 @@ def run_serve(args: argparse.Namespace) -> int:
     config = uvicorn.Config(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
                             timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, access_log=False)
     server = uvicorn.Server(config)
-    server.run()
-    # uvicorn returns without raising when the lifespan fails (say, a bad checkpoint); report it.
+    try:
+        server.run()
+    except SystemExit as exc:  # uvicorn exits with 3 when the lifespan fails (say, a bad checkpoint)
+        return exc.code if isinstance(exc.code, int) else 1
     return 0 if server.started else 3
 
 
