@@ -1,0 +1,169 @@
+"""Chaining chunks: chunk frames, decoding token sequences, and open/closed-loop encoding.
+
+Each chunk lives in its own frame: origin at the point before it, x along the heading there, and
+lengths divided by ``scale = max(entry step length, scale_floor)`` so that fast and slow walkers
+share codes. Decoding chains the chunks: the next frame comes from the last decoded points. The
+heading keeps its previous value across steps shorter than the stationary step (see model.frames).
+
+The numpy path (float64, a precomputed code table) is exact and batch-independent and is what
+the service returns; the torch path is differentiable and feeds reachability guidance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from model.frames import from_frame, headings, last_step_length, to_frame
+
+
+@dataclass(frozen=True)
+class ChunkGeometry:
+    chunk_steps: int
+    scale_floor: float  # meters per step
+    min_step: float  # meters per step below which the heading is kept
+
+
+def start_frame(points: np.ndarray, geo: ChunkGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frame after ``points (B, T, 2)``: origin (B, 2), heading (B,), scale (B,)."""
+    origin = points[:, -1, :].copy()
+    heading = headings(points, geo.min_step)[:, -1]
+    scale = np.maximum(last_step_length(points), geo.scale_floor)
+    return origin, heading, scale
+
+
+def _advance(chunk_world: np.ndarray, heading: np.ndarray, geo: ChunkGeometry):
+    """Frame after a decoded chunk (B, c, 2), keeping ``heading`` across stationary steps."""
+    disp = np.diff(chunk_world, axis=1)
+    head = heading.copy()
+    for t in range(disp.shape[1]):
+        moving = np.hypot(disp[:, t, 0], disp[:, t, 1]) >= geo.min_step
+        head = np.where(moving, np.arctan2(disp[:, t, 1], disp[:, t, 0]), head)
+    return chunk_world[:, -1, :].copy(), head, np.maximum(last_step_length(chunk_world), geo.scale_floor)
+
+
+def place_chunk(rel: np.ndarray, origin, heading, scale) -> np.ndarray:
+    """Normalised chunk-frame points (B, c, 2) into the world."""
+    return from_frame(rel * scale[:, None, None], origin, heading)
+
+
+def start_frames(histories: list[np.ndarray], geo: ChunkGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``start_frame`` of histories of different lengths: origin (B, 2), heading (B,), scale (B,)."""
+    parts = [start_frame(h[None], geo) for h in histories]
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))  # type: ignore[return-value]
+
+
+def decode_from(frame: tuple[np.ndarray, np.ndarray, np.ndarray], tokens: np.ndarray, table: np.ndarray,
+                geo: ChunkGeometry) -> np.ndarray:
+    """World-frame futures ``(B, k*c, 2)`` of tokens ``(B, k)`` starting from frames (origin, heading, scale).
+
+    table: (codebook_size, c, 2) the decoded normalised chunk of each token.
+    """
+    origin, heading, scale = frame
+    out = []
+    for j in range(tokens.shape[1]):
+        world = place_chunk(table[tokens[:, j]], origin, heading, scale)
+        out.append(world)
+        origin, heading, scale = _advance(np.concatenate([origin[:, None], world], 1), heading, geo)
+    return np.concatenate(out, 1) if out else np.zeros((tokens.shape[0], 0, 2))
+
+
+def decode_tokens(history: np.ndarray, tokens: np.ndarray, table: np.ndarray, geo: ChunkGeometry) -> np.ndarray:
+    """``decode_from`` after equal-length histories ``(B, T, 2)``."""
+    return decode_from(start_frame(history, geo), tokens, table, geo)
+
+
+def normalise_chunk(chunk_world: np.ndarray, origin, heading, scale) -> np.ndarray:
+    """World chunk (B, c, 2) into its normalised chunk frame."""
+    return to_frame(chunk_world, origin, heading) / scale[:, None, None]
+
+
+def encode_search(history: np.ndarray, future: np.ndarray, table: np.ndarray, geo: ChunkGeometry,
+                  beam: int = 1) -> np.ndarray:
+    """Closed-loop encoding by search: tokens whose decoded chain, each chunk placed in the frame left by
+    the previously *decoded* chunk, is nearest (summed squared meters) to the truth. ``beam=1`` is greedy;
+    a wider beam keeps the ``beam`` best partial sequences per item.
+
+    history: (B, T, 2); future: (B, k*c, 2). Returns tokens (B, k).
+    """
+    c, n = geo.chunk_steps, history.shape[0]
+    origin, heading, scale = start_frame(history, geo)
+    item = np.arange(n)  # which item each beam row belongs to
+    cost = np.zeros(n)
+    seqs = np.zeros((n, 0), np.int64)
+    for j in range(future.shape[1] // c):
+        target = normalise_chunk(future[item, j * c:(j + 1) * c], origin, heading, scale)
+        err = cost[:, None] + ((table[None] - target[:, None]) ** 2).sum((2, 3)) * scale[:, None] ** 2
+        rows, toks = _best_per_item(err, item, n, beam)
+        item, cost = item[rows], err[rows, toks]
+        seqs = np.concatenate([seqs[rows], toks[:, None]], 1)
+        world = place_chunk(table[toks], origin[rows], heading[rows], scale[rows])
+        origin, heading, scale = _advance(np.concatenate([origin[rows][:, None], world], 1), heading[rows], geo)
+    if seqs.shape[1] == 0:
+        return np.zeros((n, 0), np.int64)
+    first_of_item = np.arange(n) * (len(item) // n)  # each item's rows come cheapest first
+    return seqs[first_of_item]
+
+
+def _best_per_item(err: np.ndarray, item: np.ndarray, n: int, beam: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``beam`` cheapest (row, token) expansions of each item.
+
+    err: (rows, codebook_size); rows are grouped by item, the same number per item (1 at the start,
+    ``beam`` afterwards), which lets every step work on dense (n, rows_per_item * beam) arrays.
+    """
+    rows_per_item = err.shape[0] // n
+    width = min(beam, err.shape[1])
+    top = np.argpartition(err, width - 1, axis=1)[:, :width] if width < err.shape[1] else \
+        np.tile(np.arange(err.shape[1]), (err.shape[0], 1))
+    cand_cost = np.take_along_axis(err, top, 1).reshape(n, rows_per_item * width)
+    keep = min(beam, cand_cost.shape[1])
+    pick = np.argsort(cand_cost, axis=1, kind="stable")[:, :keep]  # (n, keep), cheapest first
+    local_row, local_col = pick // width, pick % width
+    rows = (np.arange(n)[:, None] * rows_per_item + local_row).reshape(-1)
+    return rows, top[rows, local_col.reshape(-1)]
+
+
+def encode_with(history, future, context, token_fn, table, geo: ChunkGeometry, closed_loop: bool) -> np.ndarray:
+    """Encoding with the codec's encoders, open-loop (frames from the truth) or closed-loop (frames
+    from the decoded chunks).
+
+    context: (B, k*c, C) or None; token_fn maps (normalised chunks (B, c, 2), context (B, c, C) | None)
+    to tokens (B,). Returns tokens (B, k).
+    """
+    c = geo.chunk_steps
+    origin, heading, scale = start_frame(history, geo)
+    tokens = []
+    for j in range(future.shape[1] // c):
+        truth = future[:, j * c:(j + 1) * c]
+        ctx = None if context is None else context[:, j * c:(j + 1) * c]
+        tok = token_fn(normalise_chunk(truth, origin, heading, scale), ctx)
+        tokens.append(tok)
+        placed = place_chunk(table[tok], origin, heading, scale) if closed_loop else truth
+        origin, heading, scale = _advance(np.concatenate([origin[:, None], placed], 1), heading, geo)
+    return np.stack(tokens, 1) if tokens else np.zeros((history.shape[0], 0), np.int64)
+
+
+def decode_soft(history: np.ndarray, chunks_rel: torch.Tensor, geo: ChunkGeometry) -> torch.Tensor:
+    """Differentiable chaining: normalised chunks ``(B, k, c, 2)`` after histories (B, T, 2) into world
+    points ``(B, k*c, 2)`` (float32). Headings are soft: the atan2 of the last displacement, blended
+    with the previous heading by a smooth gate on its length, so gradients stay finite.
+    """
+    o, h, s = (torch.as_tensor(a, dtype=chunks_rel.dtype) for a in start_frame(history, geo))
+    out = []
+    for j in range(chunks_rel.shape[1]):
+        rel = chunks_rel[:, j] * s[:, None, None]
+        cos, sin = torch.cos(h)[:, None], torch.sin(h)[:, None]
+        world = torch.stack([cos * rel[..., 0] - sin * rel[..., 1], sin * rel[..., 0] + cos * rel[..., 1]], -1)
+        world = world + o[:, None]
+        out.append(world)
+        prev = torch.cat([o[:, None], world], 1)
+        d = prev[:, -1] - prev[:, -2]
+        length = torch.sqrt((d ** 2).sum(-1) + 1e-12)
+        gate = torch.sigmoid((length - geo.min_step) / (0.25 * geo.min_step + 1e-9))
+        new_h = torch.atan2(d[:, 1], d[:, 0] + 1e-12)
+        delta = torch.remainder(new_h - h + np.pi, 2 * np.pi) - np.pi
+        h = h + gate * delta
+        o, s = world[:, -1], torch.clamp(length, min=geo.scale_floor)
+    return torch.cat(out, 1)

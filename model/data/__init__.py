@@ -1,0 +1,1 @@
+"""Data: the ETH/UCY reader, splits, windows, social context and a synthetic generator."""

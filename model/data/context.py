@@ -1,0 +1,31 @@
+"""Social context: per step, the nearness of other pedestrians in each angular sector of the agent frame.
+
+Feature ``s`` of a step is ``max(0, 1 - d_s / radius)`` where ``d_s`` is the distance to the nearest
+other pedestrian whose bearing, relative to the agent's heading at that step, falls in sector ``s``.
+Only pedestrians present at that same step are used, so nothing of the future leaks in.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def sector_context(
+    positions: np.ndarray, heading: np.ndarray, others: np.ndarray, n_sectors: int, radius: float
+) -> np.ndarray:
+    """Context ``(T, n_sectors)`` for one agent.
+
+    positions: (T, 2) the agent; heading: (T,) its heading; others: (T, M, 2) other pedestrians at the
+    same steps, NaN where absent.
+    """
+    rel = others - positions[:, None, :]
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    present = np.isfinite(dist) & (dist > 1e-6)
+    bearing = np.where(present, np.arctan2(rel[..., 1], rel[..., 0]) - heading[:, None], 0.0)
+    sector = np.floor(((bearing + np.pi) % (2 * np.pi)) / (2 * np.pi) * n_sectors).astype(np.int64)
+    sector = np.clip(sector, 0, n_sectors - 1)
+    near = np.where(present, np.clip(1.0 - dist / radius, 0.0, 1.0), 0.0)
+    out = np.zeros((positions.shape[0], n_sectors))
+    t_idx = np.broadcast_to(np.arange(positions.shape[0])[:, None], sector.shape)
+    np.maximum.at(out, (t_idx, sector), near)
+    return out

@@ -1,0 +1,57 @@
+"""``reachcast eval``: evaluate a checkpoint on ETH/UCY test windows and write the metrics."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+SCENE_CHOICES = ("eth", "hotel", "univ", "zara1", "zara2", "all")
+
+
+def add_eval_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="minADE/minFDE@K, multimodality and baselines on ETH/UCY test windows")
+    p.add_argument("--checkpoint", help="checkpoint directory (default: the shipped one)")
+    p.add_argument("--data-dir", required=True, help="ETH/UCY root (<scene>/<split>/*.txt)")
+    p.add_argument("--scene", choices=SCENE_CHOICES, default="all",
+                   help="test scene, or 'all' for the five (use per-fold checkpoints for a fair number)")
+    p.add_argument("--future-steps", type=int, choices=(12, 24), default=12)
+    p.add_argument("--num-samples", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--guidance-scale", type=float, default=None, help="default: the checkpoint's")
+    p.add_argument("--max-windows", type=int, default=0, help="evenly spaced subset per scene (0: all)")
+    p.add_argument("--out", help="write the metrics as JSON here")
+    p.set_defaults(func=run_eval)
+
+
+def _table(rows: list[dict]) -> str:
+    head = "| scene | windows | minADE | minFDE | MM | feas | gt feas | CV | CV-S |"
+    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | {r['windows']} | {r['ade']:.3f} | {r['fde']:.3f} | {r['multimodality']:.3f} "
+                     f"| {r['sample_feasibility']:.3f} | {r['gt_feasibility']:.3f} "
+                     f"| {r['cv_ade']:.3f}/{r['cv_fde']:.3f} "
+                     f"| {r['cvs_ade']:.3f}/{r['cvs_fde']:.3f} |")
+    return "\n".join(lines)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from model.data.splits import SCENES
+    from model.evaluate import EvalSpec, average, evaluate_scene
+    from model.forecaster import Forecaster
+
+    fc = Forecaster.load(args.checkpoint)
+    spec = EvalSpec(future_steps=args.future_steps, num_samples=args.num_samples, seed=args.seed,
+                    guidance_scale=args.guidance_scale, max_windows=args.max_windows)
+    scenes = SCENES if args.scene == "all" else (args.scene,)
+    rows = [evaluate_scene(fc, args.data_dir, s, spec, progress=True) for s in scenes]
+    if len(rows) > 1:
+        rows.append(average(rows))
+    print(_table(rows))
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        payload = {"spec": dataclasses.asdict(spec), "rows": rows}
+        Path(args.out).write_text(json.dumps(payload, indent=2, default=str) + "\n")
+        print(f"metrics written to {args.out}")
+    return 0

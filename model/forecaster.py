@@ -1,0 +1,200 @@
+"""The Forecaster: the one object the service and the scripts call.
+
+It holds the codec, the policy, the decoded code table and the reachable sets in memory, and runs
+batched ``forecast``, ``encode`` and ``decode``. Requests passed together are batched into one
+network call; each request draws its noise from its own seeded generator, so its result does not
+depend on the others. Trajectories are always ``decode(history, tokens)`` of the sampled tokens.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model.bits import bit2int
+from model.bundle import load_model
+from model.chunking import ChunkGeometry, decode_from, encode_search, start_frames
+from model.policy import history_features
+from model.sampler import SampleNoise, sample_bits
+from model.scene import neighbor_context
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default"
+
+
+@dataclass(frozen=True)
+class SceneRequest:
+    histories: list[np.ndarray]  # per agent (T_i, 2) world frame, spaced dt, T_i >= min_history
+    num_samples: int
+    num_tokens: int
+    guidance_scale: float
+    seed: int
+    contexts: list[np.ndarray] | None = None  # per agent (T_i, context_dim), context_source "caller" only
+
+
+@dataclass(frozen=True)
+class SceneForecast:
+    trajectories: np.ndarray  # (A, S, num_tokens * chunk_steps, 2) world frame, future only
+    tokens: np.ndarray  # (A, S, num_tokens) int64
+    feasibility: np.ndarray  # (A, S) in [0, 1]
+
+
+@dataclass(frozen=True)
+class EncodeItem:
+    history: np.ndarray  # (T, 2)
+    future: np.ndarray  # (k * chunk_steps, 2)
+    context: np.ndarray | None = None
+    neighbors: list[tuple[np.ndarray, np.ndarray]] | None = None
+
+
+@dataclass(frozen=True)
+class EncodeResult:
+    tokens: np.ndarray  # (k,) int64
+    reconstruction: np.ndarray  # (k * chunk_steps, 2)
+    ade: float
+    fde: float
+
+
+class Forecaster:
+    def __init__(self, loaded, reach=None):
+        self.model = loaded
+        self.data_cfg = loaded.data_cfg
+        self.codec = loaded.codec
+        self.policy = loaded.policy
+        if self.policy is None:
+            raise ValueError(f"checkpoint {loaded.path} holds no policy (codec-only bundles cannot forecast)")
+        ccfg = self.codec.cfg
+        self.geo = ChunkGeometry(ccfg.chunk_steps, ccfg.scale_floor, self.data_cfg.stationary_speed * self.data_cfg.dt)
+        self.table = self.codec.code_table().double().numpy()
+        self.reach = reach
+        self.encode_beam = int(loaded.manifest.get("encode_beam", 1))
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> Forecaster:
+        """Load a checkpoint bundle (default: the shipped one); raises CheckpointError when it is bad."""
+        loaded = load_model(DEFAULT_CHECKPOINT if path is None else path)
+        reach = None
+        if loaded.reach_tensors is not None:
+            from model.reach.runtime import ReachRuntime  # only bundles with reachable sets need it
+
+            reach = ReachRuntime.from_tensors(loaded.reach_cfg, loaded.reach_tensors, loaded.data_cfg.dt,
+                                              loaded.codec.cfg.chunk_steps)
+        return cls(loaded, reach)
+
+    @property
+    def info(self) -> dict[str, Any]:
+        m, pc = self.model.manifest, self.policy.cfg
+        return {
+            "name": m.get("name", "reachcast"), "version": m.get("version", "0"),
+            "checkpoint_sha256": m["files"]["weights.safetensors"]["sha256"], "dt": self.data_cfg.dt,
+            "obs_steps": self.data_cfg.obs_steps, "min_history": self.data_cfg.min_history,
+            "chunk_steps": self.geo.chunk_steps, "max_tokens": pc.max_tokens,
+            "default_tokens": int(m.get("default_tokens", min(3, pc.max_tokens))),
+            "codebook_size": self.codec.cfg.codebook_size, "context_dim": self.data_cfg.context_dim,
+            "context_source": m.get("context_source", "neighbors"), "denoiser": pc.denoiser,
+            "diffusion_steps": pc.diffusion_steps,
+            "default_guidance_scale": float(m.get("default_guidance_scale", 0.0)) if self.reach else 0.0,
+            "reachable_sets": self.reach.describe() if self.reach else [],
+            "metrics": m.get("metrics", {}),
+        }
+
+    # -- forecasting ------------------------------------------------------------------------------
+    def _contexts(self, req: SceneRequest) -> list[np.ndarray] | None:
+        if req.contexts is not None or self.info["context_source"] == "caller":
+            return req.contexts  # given contexts win (evaluation passes the recording's own)
+        dc = self.data_cfg
+        return neighbor_context(req.histories, dc.context_sectors, dc.context_radius, self.geo.min_step)
+
+    def _features(self, histories: list[np.ndarray], contexts: list[np.ndarray] | None) -> torch.Tensor:
+        dc = self.data_cfg
+        feats = [history_features(h[None], None if contexts is None else contexts[i][None], dc.obs_steps,
+                                  dc.context_dim, self.geo.min_step) for i, h in enumerate(histories)]
+        return torch.as_tensor(np.concatenate(feats), dtype=torch.float32)
+
+    @torch.no_grad()
+    def forecast(self, requests: list[SceneRequest]) -> list[SceneForecast]:
+        """Forecast several scenes at once; requests with the same num_tokens share one network batch."""
+        results: list[SceneForecast | None] = [None] * len(requests)
+        by_tokens: dict[int, list[int]] = {}
+        for i, req in enumerate(requests):
+            self._check(req)
+            by_tokens.setdefault(req.num_tokens, []).append(i)
+        for tau, idx in by_tokens.items():
+            for i, res in zip(idx, self._forecast_group([requests[i] for i in idx], tau)):
+                results[i] = res
+        return results  # type: ignore[return-value]
+
+    def _check(self, req: SceneRequest) -> None:
+        if not 1 <= req.num_tokens <= self.policy.cfg.max_tokens:
+            raise ValueError(f"num_tokens must be in [1, {self.policy.cfg.max_tokens}]")
+        if req.num_samples < 1 or req.guidance_scale < 0 or not req.histories:
+            raise ValueError("num_samples must be >= 1, guidance_scale >= 0, and there must be agents")
+        for h in req.histories:
+            if h.ndim != 2 or h.shape[1] != 2 or len(h) < self.data_cfg.min_history or not np.isfinite(h).all():
+                raise ValueError(f"each history must be (T >= {self.data_cfg.min_history}, 2) finite points")
+
+    def _forecast_group(self, reqs: list[SceneRequest], tau: int) -> list[SceneForecast]:
+        pc = self.policy.cfg
+        hists, feats, noises, scales, counts = [], [], [], [], []
+        for req in reqs:
+            f = self._features(req.histories, self._contexts(req))
+            feats.append(f.repeat_interleave(req.num_samples, 0))
+            rows = len(req.histories) * req.num_samples
+            gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
+            noises.append(SampleNoise.draw(gen, rows, tau, pc.n_bits, pc.diffusion_steps))
+            scales.append(torch.full((rows,), float(req.guidance_scale)))
+            hists.extend(h for h in req.histories for _ in range(req.num_samples))
+            counts.append((len(req.histories), req.num_samples))
+        scale = torch.cat(scales)
+        cond = self.policy.encode_history(torch.cat(feats))
+        hook, guided = None, None
+        if self.reach is not None and bool((scale > 0).any()):
+            guided = torch.nonzero(scale > 0).flatten()
+            hook = self.reach.guidance_hook(self, [hists[i] for i in guided.tolist()])
+        bits = sample_bits(self.policy, cond, SampleNoise.cat(noises), scale, hook, guided)
+        tokens = bit2int(bits).numpy()
+        traj = decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo)
+        feas = self.feasibility(hists, traj)
+        out, start = [], 0
+        for agents, samples in counts:
+            n = agents * samples
+            shape = (agents, samples)
+            out.append(SceneForecast(traj[start:start + n].reshape(*shape, *traj.shape[1:]),
+                                     tokens[start:start + n].reshape(*shape, tau),
+                                     feas[start:start + n].reshape(shape)))
+            start += n
+        return out
+
+    def feasibility(self, histories: list[np.ndarray], futures: np.ndarray) -> np.ndarray:
+        """Hard reachability feasibility (B,) of futures (B, H, 2); 1.0 when the bundle has no reachable sets."""
+        if self.reach is None:
+            return np.ones(futures.shape[0])
+        return self.reach.feasibility(histories, futures)
+
+    # -- codec ------------------------------------------------------------------------------------
+    def decode(self, histories: list[np.ndarray], tokens: list[np.ndarray]) -> list[np.ndarray]:
+        """World-frame futures (k_i * chunk_steps, 2) of token sequences (k_i,) after each history."""
+        out = []
+        for h, t in zip(histories, tokens):
+            t = np.asarray(t, dtype=np.int64)
+            if t.ndim != 1 or (t.size and (t.min() < 0 or t.max() >= self.codec.cfg.codebook_size)):
+                raise ValueError(f"tokens must be integers in [0, {self.codec.cfg.codebook_size})")
+            out.append(decode_from(start_frames([h], self.geo), t[None], self.table, self.geo)[0])
+        return out
+
+    def encode(self, items: list[EncodeItem]) -> list[EncodeResult]:
+        """Tokens of true futures (closed-loop search encoding), their reconstruction and its error."""
+        out = []
+        c = self.geo.chunk_steps
+        for it in items:
+            if len(it.future) % c:
+                raise ValueError(f"future length must be a multiple of chunk_steps={c}")
+            tok = encode_search(it.history[None], it.future[None], self.table, self.geo, beam=self.encode_beam)[0]
+            rec = self.decode([it.history], [tok])[0]
+            dist = np.linalg.norm(rec - it.future, axis=-1)
+            out.append(EncodeResult(tok, rec, float(dist.mean()) if dist.size else 0.0,
+                                    float(dist[-1]) if dist.size else 0.0))
+        return out

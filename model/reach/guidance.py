@@ -1,0 +1,128 @@
+"""The reachability check p_gamma(r | A) of the paper (Sec. IV-C) and its gradient for guidance.
+
+1. Transitions. The forecast p_1..p_T (T = tau * C, C = chunk_steps) follows the history, whose last
+   point is p_0. For token tau' = 1..tau the target is the state at p_t*, t* = (tau'-1)*C + 1 (the
+   first point of chunk tau'); the C states before it, p_{t*-k} for k = 1..C, must each lie in the BRS
+   with k*dt to go. States come from backward differences, so a history point needs a predecessor.
+   A transition passes when all its checked states pass.
+2. Deviation from the paper. Its p_gamma = 1/(tau-1) sum over chunk -> next-chunk transitions. Here
+   tau' = 1 also checks history -> first chunk, so the mean runs over tau transitions and a single
+   token has a defined feasibility.
+3. Several v_max sets. Each agent is held to the smallest set whose v_max is not below its fastest
+   history step plus ``speed_margin``; the largest set otherwise (``select_sets``). A walker who has
+   shown 0.8 m/s is judged by a tighter set than one who has shown 2 m/s.
+4. Soft version. The hard indicator 1[V <= 0] becomes sigmoid(-V / eps); log p is the mean over
+   transitions of the sum over their states of log sigmoid(-V / eps), which keeps a useful gradient
+   even when every transition fails (a log of the mean would only push the least bad one).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+
+from model.reach.dynamics import states_from_positions
+from model.reach.field import ReachField
+
+
+def select_sets(field: ReachField, history: torch.Tensor, speed_margin: float,
+                history_lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """The v_max set of each agent: history (B, H, 2) world points -> (B,) long.
+
+    history_lengths (B,) optional: the number of valid points at the end of each row.
+    """
+    d = history[:, 1:] - history[:, :-1]
+    speed = torch.linalg.vector_norm(d, dim=-1) / field.dt  # (B, H-1)
+    if history_lengths is not None:
+        h = history.shape[1]
+        first_valid = (h - history_lengths.to(history.device)).unsqueeze(1)  # index of the first valid point
+        steps = torch.arange(1, h, device=history.device).unsqueeze(0)
+        speed = torch.where(steps > first_valid, speed, torch.zeros_like(speed))
+    need = speed.amax(dim=1) + speed_margin if speed.shape[1] else speed.new_full(d.shape[:1], speed_margin)
+    below = (field.v_max.unsqueeze(0) < need.unsqueeze(1)).sum(dim=1)
+    return below.clamp(max=field.n_sets - 1).long()
+
+
+def transition_values(field: ReachField, history: torch.Tensor, future: torch.Tensor,
+                      set_index: torch.Tensor, chunk_steps: int,
+                      history_lengths: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """BRS values of the checked states: history (B, H, 2), future (B, T, 2) world points.
+
+    Returns values (B, tau, C) with tau = T // C (index [b, tau'-1, k-1] is the state k steps before
+    token tau''s target) and valid (B, tau, C) bool (False for history states without a velocity).
+    """
+    b, h = history.shape[:2]
+    tau = future.shape[1] // chunk_steps
+    pts = torch.cat([history, future[:, : tau * chunk_steps]], dim=1)
+    states = states_from_positions(pts, field.dt)  # state j belongs to point j+1; p_i -> h-2+i
+    dev = pts.device
+    tok = torch.arange(tau, device=dev).view(tau, 1)
+    k = torch.arange(1, chunk_steps + 1, device=dev).view(1, chunk_steps)
+    target_idx = (h - 2 + tok * chunk_steps + 1).expand(tau, chunk_steps)
+    state_idx = target_idx - k
+    valid = (state_idx >= 0).unsqueeze(0).expand(b, tau, chunk_steps)
+    if history_lengths is not None:  # point index of a state is state_idx+1; its predecessor must be valid
+        first_valid = (h - history_lengths.to(dev)).view(b, 1, 1)
+        valid = valid & (state_idx.unsqueeze(0) >= first_valid)
+    gather = lambda idx: states[:, idx.clamp_min(0).reshape(-1)]  # noqa: E731  (B, tau*C, 4)
+    s, t = gather(state_idx), gather(target_idx)
+    n = tau * chunk_steps
+    v = field.value(s.reshape(-1, 4), t.reshape(-1, 4),
+                    set_index.view(b, 1).expand(b, n).reshape(-1),
+                    k.expand(tau, chunk_steps).reshape(1, -1).expand(b, n).reshape(-1))
+    return v.view(b, tau, chunk_steps), valid
+
+
+def feasibility_hard(field: ReachField, history: torch.Tensor, future: torch.Tensor,
+                     set_index: torch.Tensor, chunk_steps: int,
+                     history_lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """Share of passing transitions, (B,) in [0, 1]; history (B, H, 2), future (B, tau*C, 2).
+
+    Includes the history -> first chunk transition (see the module docstring, item 2).
+    """
+    with torch.no_grad():
+        v, valid = transition_values(field, history, future, set_index, chunk_steps, history_lengths)
+        passed = ((v <= 0) | ~valid).all(dim=2)
+        return passed.float().mean(dim=1)
+
+
+def soft_log_feasibility(field: ReachField, history: torch.Tensor, future: torch.Tensor,
+                         set_index: torch.Tensor, chunk_steps: int, softness: float,
+                         history_lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """Differentiable log p_gamma(r | A): (B,), mean over transitions of sum of log sigmoid(-V/eps).
+
+    history (B, H, 2), future (B, tau*C, 2) world points; softness eps in the unit of V (m).
+    """
+    v, valid = transition_values(field, history, future, set_index, chunk_steps, history_lengths)
+    logs = F.logsigmoid(-v / softness) * valid.to(v.dtype)
+    return logs.sum(dim=2).mean(dim=1)
+
+
+def make_guidance(field: ReachField, decode_soft: Callable[[torch.Tensor], torch.Tensor],
+                  history_points: torch.Tensor, set_index: torch.Tensor, scale: float,
+                  chunk_steps: int = 4, softness: float = 0.1,
+                  history_lengths: torch.Tensor | None = None
+                  ) -> Callable[[torch.Tensor, int], torch.Tensor]:
+    """A guidance hook ``grad_log_p(A_k (B, tau, n_bits), k) -> scale * grad_A sum_b log p_b``.
+
+    decode_soft maps analog bits (B, tau, n_bits) to the future points (B, tau*chunk_steps, 2),
+    p_1..p_T in the world frame of history_points (B, H, 2), differentiably. The hook returns
+    ``scale * g`` and NOT Sigma_k: the sampler applies mu~ = mu + Sigma_k * hook(A, k) (Algorithm 1,
+    line 6). It works under ``torch.no_grad`` and ``torch.inference_mode`` and leaves no graph behind.
+    """
+    history = history_points.detach()
+    sets = set_index.detach().long()
+    lengths = None if history_lengths is None else history_lengths.detach()
+
+    def grad_log_p(a_k: torch.Tensor, k: int) -> torch.Tensor:
+        with torch.inference_mode(False), torch.enable_grad():
+            a = a_k.detach().clone().requires_grad_(True)
+            future = decode_soft(a)
+            logp = soft_log_feasibility(field, history.clone(), future, sets.clone(), chunk_steps,
+                                        softness, None if lengths is None else lengths.clone())
+            (g,) = torch.autograd.grad(logp.sum(), a)
+        return (scale * g).detach()
+
+    return grad_log_p

@@ -1,0 +1,72 @@
+"""The reverse loop of the paper's Algorithm 1, with an optional reachability guidance hook.
+
+All randomness is drawn up front, per request, from that request's own ``torch.Generator``
+(``draw_noise``); the loop itself is deterministic given the noise. So a request's samples do not
+depend on which other requests share its batch.
+
+Guidance: ``grad_log_p(A, k) -> (B_g, tau, n_bits)`` is called on the guided rows. Following
+Algorithm 1, a provisional A'_k ~ N(mu, Sigma) is drawn, the gradient is taken there, and the mean
+becomes mu + s * Sigma_k * grad before the real draw.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from model.policy import ActionPolicy
+
+GuidanceHook = Callable[[torch.Tensor, int], torch.Tensor]
+
+
+@dataclass(frozen=True)
+class SampleNoise:
+    init: torch.Tensor  # (B, tau, n_bits): A_K
+    steps: torch.Tensor  # (K, B, tau, n_bits): the noise of each reverse step
+    guide: torch.Tensor  # (K, B, tau, n_bits): the noise of the provisional draw A'_k
+
+    @staticmethod
+    def draw(generator: torch.Generator, rows: int, tau: int, n_bits: int, steps: int) -> SampleNoise:
+        shape = (rows, tau, n_bits)
+        init = torch.randn(shape, generator=generator)
+        return SampleNoise(init, torch.randn((steps, *shape), generator=generator),
+                           torch.randn((steps, *shape), generator=generator))
+
+    @staticmethod
+    def cat(parts: list[SampleNoise]) -> SampleNoise:
+        return SampleNoise(torch.cat([p.init for p in parts]), torch.cat([p.steps for p in parts], 1),
+                           torch.cat([p.guide for p in parts], 1))
+
+
+@torch.no_grad()
+def sample_bits(policy: ActionPolicy, cond: torch.Tensor, noise: SampleNoise, scale: torch.Tensor | None = None,
+                guidance: GuidanceHook | None = None, guided_rows: torch.Tensor | None = None,
+                ddim_steps: int | None = None) -> torch.Tensor:
+    """Sample analog bits ``(B, tau, n_bits)`` given history encodings ``cond (B, d)``.
+
+    scale: (B,) guidance scale per row; guided_rows: indices of the rows the hook sees (its batch).
+    ddim_steps: None for DDPM ancestral sampling over all K steps, else deterministic DDIM over that many.
+    """
+    sched, pred = policy.schedule, policy.cfg.prediction
+    k_seq = list(range(sched.steps - 1, -1, -1))
+    if ddim_steps is not None:
+        k_seq = torch.linspace(sched.steps - 1, 0, ddim_steps).round().long().unique_consecutive().tolist()
+    a = noise.init.clone()
+    for i, k in enumerate(k_seq):
+        k_b = torch.full((a.shape[0],), k, dtype=torch.long)
+        out = policy.denoise(cond, a, k_b)
+        if ddim_steps is None:
+            st = sched.step(out, k, a, pred)
+        else:
+            st = sched.ddim_step(out, k, k_seq[i + 1] if i + 1 < len(k_seq) else -1, a, pred)
+        mean, std = st.mean, st.variance.sqrt()
+        if guidance is not None and guided_rows is not None and len(guided_rows) and st.variance > 0:
+            provisional = mean[guided_rows] + std * noise.guide[k, guided_rows]
+            with torch.enable_grad():
+                grad = guidance(provisional, k)
+            mean = mean.clone()
+            mean[guided_rows] += scale[guided_rows, None, None] * st.variance * grad
+        a = mean + std * noise.steps[k] if ddim_steps is None else mean
+    return a

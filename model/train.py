@@ -1,0 +1,114 @@
+"""Training orchestration: codec, then policy, then a checkpoint bundle. No argparse here."""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.bundle import load_model, save_model
+from model.chunking import ChunkGeometry
+from model.codec import HAQCodec
+from model.config import CodecConfig, DataConfig, PolicyConfig, TrainConfig, to_dict
+from model.data.splits import load_split, split_files
+from model.data.synthetic import synthetic_recordings
+from model.data.windows import Windows, make_windows
+from model.train_codec import roundtrip, train_codec
+from model.train_policy import train_policy
+
+
+@dataclass(frozen=True)
+class TrainJob:
+    out: Path
+    data_dir: Path | None  # None: synthetic walkers (tests, smoke runs)
+    scene: str = "all"
+    data: DataConfig = DataConfig()
+    codec: CodecConfig = CodecConfig()
+    policy: PolicyConfig = PolicyConfig()
+    train: TrainConfig = TrainConfig()
+    stage: str = "all"  # "codec", "policy" (reuses the codec of ``out``) or "all"
+    encode_beam: int = 16  # beam width of the closed-loop encoding used for policy targets
+    val_stride: int = 1  # use every n-th validation window (speed)
+    progress: bool = True
+    extra_info: dict = field(default_factory=dict)
+
+
+def geometry(dc: DataConfig, cc: CodecConfig) -> ChunkGeometry:
+    return ChunkGeometry(cc.chunk_steps, cc.scale_floor, dc.stationary_speed * dc.dt)
+
+
+def job_windows(job: TrainJob) -> tuple[Windows, Windows, dict]:
+    """Training windows (variable futures) and 12-step validation windows, with their provenance."""
+    val_cfg = dataclasses.replace(job.data, future_steps=12, min_future_steps=12)
+    if job.data_dir is None:
+        seed = job.train.seed
+        train = make_windows(synthetic_recordings(seed), job.data)
+        val = make_windows(synthetic_recordings(seed + 1000, n_recordings=2), val_cfg)
+        return train, val, {"source": "synthetic", "seed": seed}
+    train = make_windows(load_split(job.data_dir, job.scene, "train"), job.data)
+    val = make_windows(load_split(job.data_dir, job.scene, "val"), val_cfg)
+    prov = {"source": "eth_ucy", "scene": job.scene, "train_files": [p.name for p in
+            split_files(job.data_dir, job.scene, "train")], "val_files": [p.name for p in
+            split_files(job.data_dir, job.scene, "val")]}
+    return train, val.select(np.arange(0, len(val), job.val_stride)), prov
+
+
+def run_training(job: TrainJob) -> Path:
+    """Train what ``job.stage`` asks for and write the bundle to ``job.out``; returns its path."""
+    torch.manual_seed(job.train.seed)
+    t0 = time.time()
+    train, val, provenance = job_windows(job)
+    dc = job.data
+    cc = dataclasses.replace(job.codec, context_dim=dc.context_dim)
+    pc = dataclasses.replace(job.policy, obs_steps=dc.obs_steps, context_dim=dc.context_dim,
+                             max_tokens=dc.future_steps // cc.chunk_steps)
+    geo = geometry(dc, cc)
+    if job.stage == "policy":
+        codec: HAQCodec = load_model(job.out).codec
+        codec_metrics = load_model(job.out).manifest.get("metrics", {}).get("codec", {})
+    else:
+        codec, codec_metrics = train_codec(cc, train, val, geo, job.train, progress=job.progress)
+        codec_metrics.update(_roundtrips(codec, val, geo, job.encode_beam))
+    t_codec = time.time() - t0
+    policy, policy_metrics = None, {}
+    if job.stage in ("policy", "all"):
+        table = codec.code_table().double().numpy()
+        policy, policy_metrics = train_policy(pc, dc, train, val, table, geo, job.train, job.encode_beam,
+                                              job.progress)
+    info = {
+        "name": "reachcast", "version": job.extra_info.get("version", "0.1.0"),
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "provenance": provenance, "train_config": to_dict(job.train), "encode_beam": job.encode_beam,
+        "context_source": "neighbors", "default_tokens": 3,
+        "metrics": {"codec": _summary(codec_metrics), "policy": _summary(policy_metrics),
+                    "train_seconds": {"codec": round(t_codec, 1), "total": round(time.time() - t0, 1)}},
+        **{k: v for k, v in job.extra_info.items() if k != "version"},
+    }
+    return save_model(job.out, dc, codec, policy, info)
+
+
+def _roundtrips(codec: HAQCodec, val: Windows, geo: ChunkGeometry, beam: int) -> dict:
+    rt = roundtrip(codec, val, geo, "beam" if beam > 1 else "search", 12)
+    return {"val_roundtrip_ade_12": rt.ade, "val_roundtrip_fde_12": rt.fde, "val_used_share_12": rt.used_share}
+
+
+def _summary(metrics: dict) -> dict:
+    """Metrics without the per-epoch history (kept short for the manifest)."""
+    return {k: v for k, v in metrics.items() if k != "epochs"}
+
+
+def build_tiny_checkpoint(out: str | Path, seed: int = 0, denoiser: str = "transformer") -> Path:
+    """A tiny, fast model on synthetic walkers, for tests and smoke runs (about 10-20 s on 2 cores)."""
+    job = TrainJob(
+        out=Path(out), data_dir=None,
+        codec=CodecConfig(codebook_size=64, code_dim=32, top_codebook_size=16, hidden=64),
+        policy=PolicyConfig(denoiser=denoiser, d_model=32, hidden=64, n_heads=2, n_bits=6),
+        train=TrainConfig(seed=seed, codec_epochs=25, policy_epochs=15, batch_size=128, codec_lr=3e-3,
+                          policy_lr=3e-3),
+        encode_beam=1, progress=False)
+    return run_training(job)
