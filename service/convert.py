@@ -211,9 +211,11 @@ def decode_inputs(req: DecodeRequest, spec: Spec) -> tuple[list[np.ndarray], lis
         if len(item.tokens) > spec.max_encode_tokens:
             errs.add([*loc, "tokens"], f"has {len(item.tokens)} tokens; at most {spec.max_encode_tokens}")
             continue
-        for j, tok in enumerate(item.tokens):
-            if tok >= spec.codebook_size:
-                errs.add([*loc, "tokens", j], f"must be in [0, codebook_size={spec.codebook_size})")
+        bad = [j for j, tok in enumerate(item.tokens) if tok >= spec.codebook_size]
+        for j in bad:
+            errs.add([*loc, "tokens", j], f"must be in [0, codebook_size={spec.codebook_size})")
+        if bad:
+            continue  # an out-of-range token may not even fit an int64
         histories.append(_recent(_points(item.history), spec)[0])
         tokens.append(np.asarray(item.tokens, dtype=np.int64))
     errs.raise_any()

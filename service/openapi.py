@@ -12,6 +12,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from service.convert import Spec
 from service.errors import PROBLEM_JSON
 from service.schemas import Problem
 
@@ -46,6 +47,23 @@ def _problem_response(code: str) -> dict[str, Any]:
     return out
 
 
+def _constrain(schemas: dict[str, Any], spec: Spec) -> None:
+    """Write the loaded model's and the settings' limits into the request schemas, so that generated
+    clients and fuzzers know them (pydantic cannot: they are known only once the checkpoint is loaded)."""
+    props = {name: schemas[name]["properties"] for name in
+             ("ForecastRequest", "AgentIn", "EncodeRequest", "EncodeItemIn", "DecodeRequest", "DecodeItemIn")}
+    props["ForecastRequest"]["agents"]["maxItems"] = spec.max_agents
+    props["ForecastRequest"]["num_samples"]["maximum"] = spec.max_samples
+    props["ForecastRequest"]["num_tokens"]["anyOf"][0]["maximum"] = spec.max_tokens
+    for name in ("AgentIn", "EncodeItemIn", "DecodeItemIn"):
+        props[name]["history"]["minItems"] = spec.min_history
+    for name in ("EncodeRequest", "DecodeRequest"):
+        props[name]["items"]["maxItems"] = spec.max_agents
+    tokens = props["DecodeItemIn"]["tokens"]
+    tokens["maxItems"] = spec.max_encode_tokens
+    tokens["items"]["maximum"] = spec.codebook_size - 1
+
+
 def build_openapi(app: FastAPI) -> dict[str, Any]:
     if app.openapi_schema is not None:
         return app.openapi_schema
@@ -62,5 +80,8 @@ def build_openapi(app: FastAPI) -> dict[str, Any]:
             responses = op.setdefault("responses", {})
             for code in _errors_for(path, method):
                 responses[code] = _problem_response(code)
-    app.openapi_schema = doc
+    spec = app.state.service.spec
+    if spec is not None:
+        _constrain(schemas, spec)
+        app.openapi_schema = doc  # cached only once complete: before the model loads, limits are unknown
     return doc

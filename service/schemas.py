@@ -9,18 +9,29 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictFloat
 
 COORD_LIMIT = 1e6  # meters; API.md rejects coordinates whose absolute value is above this
 TIME_LIMIT = 1e10  # seconds; covers Unix times and keeps time spans finite
 
-# Strict: numbers must be JSON numbers (not strings or booleans); ints are accepted as floats.
+
+
+def _json_number(value: Any) -> Any:
+    # JSON Schema counts 3.0 as an integer, so integral floats pass on to int validation;
+    # strings and booleans, which pydantic's lax mode would convert, are refused.
+    if isinstance(value, bool | str | bytes):
+        raise ValueError("must be a JSON number")
+    return value
+
+
+# Numbers must be JSON numbers (not strings or booleans); ints are accepted as floats.
+JsonInt = Annotated[int, BeforeValidator(_json_number)]
 Coord = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
 Point = Annotated[list[Coord], Field(min_length=2, max_length=2, description="[x, y] in meters")]
 Track = Annotated[list[Point], Field(min_length=1, description="points oldest first, dt apart")]
 Feature = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
 Time = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-TIME_LIMIT, le=TIME_LIMIT)]
-Token = Annotated[StrictInt, Field(ge=0, description="in [0, codebook_size)")]
+Token = Annotated[JsonInt, Field(ge=0, description="in [0, codebook_size)")]
 
 
 class _Request(BaseModel):
@@ -38,13 +49,13 @@ class AgentIn(_Request):
 
 class ForecastRequest(_Request):
     agents: Annotated[list[AgentIn], Field(min_length=1, description="1 .. limits.max_agents")]
-    num_samples: Annotated[StrictInt, Field(ge=1, description="1 .. limits.max_samples")] = 20
-    num_tokens: Annotated[StrictInt | None, Field(
+    num_samples: Annotated[JsonInt, Field(ge=1, description="1 .. limits.max_samples")] = 20
+    num_tokens: Annotated[JsonInt | None, Field(
         ge=1, description="1 .. max_tokens; null: default_tokens")] = None
     guidance_scale: Annotated[StrictFloat | None, Field(
         ge=0, allow_inf_nan=False, description="0 turns guidance off; null: default_guidance_scale")] = None
-    seed: Annotated[StrictInt | None, Field(
-        ge=-(2**63), le=2**64 - 1, description="same seed, same response; null: a random seed")] = None
+    seed: Annotated[JsonInt | None, Field(
+        description="same seed, same response (any integer, taken modulo 2**63); null: a random seed")] = None
     return_tokens: StrictBool = True
 
 

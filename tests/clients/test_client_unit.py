@@ -35,7 +35,8 @@ def test_retry_delay_honours_retry_after_and_caps():
     assert retry_delay(r, 0, 30) == 2.0
     assert retry_delay(httpx.Response(503, headers={"Retry-After": "100"}), 0, 5) == 5
     assert retry_delay(httpx.Response(503), 2, 30) == 1.0
-    assert retry_delay(httpx.Response(503, headers={"Retry-After": "Wed, 21 Oct 2015 07:28:00 GMT"}), 0, 30) == 0
+    past = httpx.Response(503, headers={"Retry-After": "Wed, 21 Oct 2015 07:28:00 GMT"})
+    assert retry_delay(past, 0, 30) == 0
 
 
 def test_client_retries_503_then_succeeds_and_raises_problems():
@@ -47,7 +48,8 @@ def test_client_retries_503_then_succeeds_and_raises_problems():
             return httpx.Response(503, headers={"Retry-After": "0"}, json={"status": 503, "detail": "busy"})
         if request.url.path == "/v1/model":
             return httpx.Response(200, json={"name": "m"})
-        return httpx.Response(422, json={"status": 422, "detail": "bad", "errors": [{"loc": ["body"], "msg": "x"}]})
+        errors = [{"loc": ["body"], "msg": "x"}]
+        return httpx.Response(422, json={"status": 422, "detail": "bad", "errors": errors})
 
     with ReachcastClient("http://test", api_key="k", transport=httpx.MockTransport(handler)) as c:
         assert c.model() == {"name": "m"}

@@ -117,7 +117,8 @@ def test_solo_calls_run_alone_on_the_same_thread():
     async def main():
         b = Batcher(fn, max_batch_agents=100, max_wait_ms=30, max_queue=10)
         await b.start()
-        r = await asyncio.gather(b.submit(2, 1, 5), b.call(lambda: seen.append(threading.get_ident()) or 7, 5))
+        solo = b.call(lambda: seen.append(threading.get_ident()) or 7, 5)
+        r = await asyncio.gather(b.submit(2, 1, 5), solo)
         await b.stop()
         return r
 

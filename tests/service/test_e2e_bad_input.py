@@ -126,7 +126,7 @@ def test_future_not_a_multiple_of_chunk_steps(http, info):
           ["body", "items", 0, "future"])
 
 
-@pytest.mark.parametrize("token", [-1, "codebook_size"])
+@pytest.mark.parametrize("token", [-1, "codebook_size", 2**70])
 def test_token_out_of_range(http, info, token):
     tok = info["codebook_size"] if token == "codebook_size" else token
     check(http.post("/v1/decode", json={"items": [{"history": hist(), "tokens": [0, tok]}]}), 422,

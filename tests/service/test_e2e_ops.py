@@ -1,4 +1,4 @@
-"""Operations against the real server: auth, overload (503 + Retry-After), graceful shutdown, startup errors."""
+"""Operations on the real server: auth, overload (503 + Retry-After), graceful shutdown, startup errors."""
 
 import asyncio
 import logging

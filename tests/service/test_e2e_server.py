@@ -1,7 +1,6 @@
 """End to end: the real server (uvicorn on 127.0.0.1) with the real Forecaster on the tiny checkpoint."""
 
 import asyncio
-import json
 
 import httpx
 import numpy as np
@@ -38,7 +37,8 @@ def walk(n, start=(0.0, 0.0), vel=(1.0, 0.2), dt=0.4):
 
 
 def scene(n_agents=3, n=8):
-    return [{"id": f"a{i}", "history": walk(n, start=(i * 1.5, -i), vel=(1.0, 0.1 * i))} for i in range(n_agents)]
+    return [{"id": f"a{i}", "history": walk(n, start=(i * 1.5, -i), vel=(1.0, 0.1 * i))}
+            for i in range(n_agents)]
 
 
 def problem(r, status):
@@ -102,7 +102,8 @@ def test_timestamps_are_resampled(http, info):
                                         "num_samples": 2, "seed": 1}).json()
     b = http.post("/v1/forecast", json={"agents": [{"id": "x", "history": hist[::2]}],
                                         "num_samples": 2, "seed": 1}).json()
-    np.testing.assert_allclose(a["forecasts"][0]["trajectories"], b["forecasts"][0]["trajectories"], atol=1e-6)
+    np.testing.assert_allclose(a["forecasts"][0]["trajectories"], b["forecasts"][0]["trajectories"],
+                               atol=1e-6)
 
 
 def test_encode_decode_agree(http, info):
@@ -136,8 +137,9 @@ def test_same_seed_same_answer_alone_and_under_concurrent_traffic(server, http):
         assert a["tokens"] == b["tokens"]
         np.testing.assert_array_equal(a["trajectories"], b["trajectories"])
     metrics = http.get("/metrics").text
-    merged = [line for line in metrics.splitlines() if line.startswith('reachcast_batch_requests_bucket{le="1.0"}')]
-    total = [line for line in metrics.splitlines() if line.startswith("reachcast_batch_requests_count")]
+    lines = metrics.splitlines()
+    merged = [line for line in lines if line.startswith('reachcast_batch_requests_bucket{le="1.0"}')]
+    total = [line for line in lines if line.startswith("reachcast_batch_requests_count")]
     assert float(merged[0].split()[-1]) < float(total[0].split()[-1]), "no request was ever batched"
 
 

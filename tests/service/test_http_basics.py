@@ -25,7 +25,7 @@ def assert_problem(response, status):
     assert response.headers["content-type"].startswith(PROBLEM)
     body = response.json()
     assert body["status"] == status
-    assert isinstance(body["type"], str) and isinstance(body["title"], str) and isinstance(body["detail"], str)
+    assert all(isinstance(body[k], str) for k in ("type", "title", "detail"))
     return body
 
 
