@@ -70,10 +70,10 @@ class ReachField:
     (evenly spaced on [0, v_max]), K slices (k*dt to go, k = 1..K), y >= 0 only.
     """
 
-    def __init__(self, cache: dict[str, np.ndarray], device: str | torch.device = "cpu",
-                 dtype: torch.dtype = torch.float32):
-        def as_t(a: np.ndarray) -> torch.Tensor:
-            return torch.as_tensor(np.asarray(a, dtype=np.float64), device=device).to(dtype)
+    def __init__(self, cache: dict[str, np.ndarray] | dict[str, torch.Tensor],
+                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32):
+        def as_t(a: np.ndarray | torch.Tensor) -> torch.Tensor:  # numpy (load_cache) or torch (bundles)
+            return torch.as_tensor(a).to(device=device, dtype=dtype)
 
         self.values = as_t(cache["values"])
         self.v_max = as_t(cache["v_max"])
@@ -81,14 +81,17 @@ class ReachField:
         self.speed_tol = as_t(cache["speed_tol"])
         self.radius = as_t(cache["radius"])
         self.dt = float(cache["dt"][0])
-        self.tube = bool(cache["tube"][0]) if "tube" in cache else False
+        self.tube = bool(cache["tube"][0])
         self.a_max = float(cache["a_max"][0])
         self.omega_max = float(cache["omega_max"][0])
-        s, self.n_v0, self.slices, self.nx, self.ny, self.nv, self.ntheta = self.values.shape
+        _, self.n_v0, self.slices, self.nx, self.ny, self.nv, self.ntheta = self.values.shape
+        if self.n_v0 < 2:
+            raise ValueError("reach cache: at least two target-speed bins are needed")
         self._flat = self.values.reshape(-1, self.nx, self.ny, self.nv, self.ntheta)
 
     @classmethod
-    def load(cls, path: str, device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> ReachField:
+    def load(cls, path: str, device: str | torch.device = "cpu",
+             dtype: torch.dtype = torch.float32) -> ReachField:
         """Load a safetensors cache written by ``solver.save_cache``."""
         from model.reach.solver import load_cache
 
@@ -97,6 +100,10 @@ class ReachField:
     @property
     def n_sets(self) -> int:
         return int(self.v_max.shape[0])
+
+    def describe(self) -> list[dict[str, float]]:
+        """The limits of each set, as GET /v1/model lists them under ``reachable_sets``."""
+        return [{"v_max": float(v), "a_max": self.a_max, "omega_max": self.omega_max} for v in self.v_max]
 
     def value(self, states: torch.Tensor, targets: torch.Tensor, set_index: torch.Tensor,
               steps_to_go: torch.Tensor) -> torch.Tensor:

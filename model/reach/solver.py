@@ -36,7 +36,7 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from model.config import ReachConfig
-from model.reach.dynamics import DubinsLimits, extreme_controls, step, wrap_angle
+from model.reach.dynamics import DubinsLimits, extreme_controls, step
 
 _PAD = 3  # periodic padding of the heading axis; a cubic stencil needs 2 cells either side
 _FLOW_SUBSTEPS = 2  # midpoint steps inside one solver step h
@@ -180,7 +180,8 @@ def _min_over_controls(coeffs: np.ndarray, coords: np.ndarray) -> np.ndarray:
     return out
 
 
-def build_cache(cfg: ReachConfig, dt: float, chunk_steps: int, progress: bool = True) -> dict[str, np.ndarray]:
+def build_cache(cfg: ReachConfig, dt: float, chunk_steps: int,
+                progress: bool = True) -> dict[str, np.ndarray]:
     """Solve every v_max set; the dict that ``save_cache`` writes and ``ReachField`` reads.
 
     Keys: values (S, n_v0, K, nx, ny, nv, ntheta) float16 with K = chunk_steps and ny = nx//2+1;

@@ -1,0 +1,22 @@
+"""A small synthetic BRS cache, built once per test session (a few seconds)."""
+
+from __future__ import annotations
+
+import pytest
+
+from model.config import ReachConfig
+from model.reach.solver import build_cache
+
+DT = 0.4
+CHUNK = 3
+
+
+@pytest.fixture(scope="session")
+def small_cfg() -> ReachConfig:
+    return ReachConfig(v_max=(1.0, 2.0), a_max=1.0, omega_max=1.5, nx=21, nv=7, ntheta=12, n_v0=3,
+                       speed_tol=0.3, velocity_tol=0.3, heading_tol=0.5, substeps=2)
+
+
+@pytest.fixture(scope="session")
+def small_cache(small_cfg: ReachConfig) -> dict:
+    return build_cache(small_cfg, DT, CHUNK, progress=False)
