@@ -21,6 +21,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batches", type=int, default=400, help="batches per epoch at most (0: all)")
     p.add_argument("--denoiser", choices=("transformer", "mlp"), default="transformer")
     p.add_argument("--d-model", type=int, default=128)
+    p.add_argument("--prediction", choices=("sample", "epsilon"), default="sample",
+                   help="what the denoiser predicts (sample = clean bits, measured better here)")
     p.add_argument("--plain-vq", action="store_true", help="plain VQ-VAE without the top (context) level")
     p.add_argument("--beam", type=int, default=16, help="beam width of the closed-loop encoding")
     p.add_argument("--future-steps", type=int, default=24, help="longest training future (steps)")
@@ -45,7 +47,7 @@ def run_train(args: argparse.Namespace) -> int:
         out=Path(args.out), data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
         data=dataclasses.replace(DataConfig(), future_steps=args.future_steps),
         codec=CodecConfig(hierarchical=not args.plain_vq),
-        policy=PolicyConfig(denoiser=args.denoiser, d_model=args.d_model),
+        policy=PolicyConfig(denoiser=args.denoiser, d_model=args.d_model, prediction=args.prediction),
         train=TrainConfig(seed=args.seed, batch_size=args.batch_size, codec_epochs=args.codec_epochs,
                           policy_epochs=args.policy_epochs, max_batches_per_epoch=args.max_batches),
         stage=args.stage, encode_beam=args.beam, val_stride=args.val_stride, progress=not args.quiet)

@@ -108,7 +108,7 @@ def build_tiny_checkpoint(out: str | Path, seed: int = 0, denoiser: str = "trans
         out=Path(out), data_dir=None,
         codec=CodecConfig(codebook_size=64, code_dim=32, top_codebook_size=16, hidden=64),
         policy=PolicyConfig(denoiser=denoiser, d_model=32, hidden=64, n_heads=2, n_bits=6),
-        train=TrainConfig(seed=seed, codec_epochs=25, policy_epochs=15, batch_size=128, codec_lr=3e-3,
+        train=TrainConfig(seed=seed, codec_epochs=25, policy_epochs=40, batch_size=64, codec_lr=3e-3,
                           policy_lr=3e-3),
         encode_beam=1, progress=False)
     return run_training(job)

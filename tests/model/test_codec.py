@@ -1,0 +1,75 @@
+import numpy as np
+import torch
+
+from model.chunking import ChunkGeometry, decode_soft, decode_tokens, encode_search, start_frame
+from model.codec import HAQCodec
+from model.config import CodecConfig, DataConfig
+from model.data.synthetic import synthetic_recordings
+from model.data.windows import make_windows
+from model.quantizer import VectorQuantizer, usage_stats
+
+GEO = ChunkGeometry(4, 0.12, 0.04)
+
+
+def test_codec_round_trip_error_after_short_training(tiny_forecaster):
+    """The tiny codec (a few seconds of training) stays under a fixed round-trip bound on unseen walkers."""
+    w = make_windows(synthetic_recordings(77, n_recordings=2), DataConfig(future_steps=12, min_future_steps=12))
+    fc = tiny_forecaster
+    tokens = encode_search(w.history, w.future, fc.table, fc.geo)
+    recon = decode_tokens(w.history, tokens, fc.table, fc.geo)
+    ade = np.linalg.norm(recon - w.future, axis=-1).mean()
+    cv = w.history[:, -1:] + (w.history[:, -1] - w.history[:, -2])[:, None] * np.arange(1, 13)[None, :, None]
+    cv_ade = np.linalg.norm(cv - w.future, axis=-1).mean()
+    assert ade < 0.25 and ade < 0.5 * cv_ade
+    assert usage_stats(torch.as_tensor(tokens), fc.codec.cfg.codebook_size)["used_share"] > 0.3
+
+
+def test_beam_search_never_worse_than_greedy(tiny_forecaster):
+    fc = tiny_forecaster
+    w = make_windows(synthetic_recordings(78, n_recordings=1), DataConfig(future_steps=12, min_future_steps=12))
+    errs = []
+    for beam in (1, 8):
+        rec = decode_tokens(w.history, encode_search(w.history, w.future, fc.table, fc.geo, beam), fc.table, fc.geo)
+        errs.append(((rec - w.future) ** 2).sum((1, 2)))
+    assert np.all(errs[1] <= errs[0] + 1e-9)
+
+
+def test_decode_soft_matches_exact_decode_on_one_hot_codes(tiny_forecaster):
+    fc = tiny_forecaster
+    rng = np.random.default_rng(0)
+    hist = np.cumsum(rng.normal(0.3, 0.05, (5, 8, 2)), 1)
+    tokens = rng.integers(0, fc.codec.cfg.codebook_size, (5, 3))
+    exact = decode_tokens(hist, tokens, fc.table, fc.geo)
+    rel = torch.as_tensor(fc.table[tokens], dtype=torch.float64)
+    soft = decode_soft(hist, rel, fc.geo).numpy()
+    moving = np.linalg.norm(np.diff(exact, axis=1), axis=-1).min(1) > 5 * fc.geo.min_step
+    np.testing.assert_allclose(soft[moving], exact[moving], atol=1e-3)
+
+
+def test_plain_vq_mode_has_no_top_level():
+    plain = HAQCodec(CodecConfig(hierarchical=False, codebook_size=16, code_dim=8, hidden=16))
+    haq = HAQCodec(CodecConfig(codebook_size=16, code_dim=8, hidden=16, top_codebook_size=4))
+    assert not hasattr(plain, "top_vq") and hasattr(haq, "top_vq")
+    chunk = torch.randn(10, 4, 2)
+    assert plain(chunk, None)[0].shape == (10, 4, 2)
+    assert haq(chunk, torch.rand(10, 4, 8))[0].shape == (10, 4, 2)
+
+
+def test_quantizer_straight_through_and_dead_code_restart():
+    torch.manual_seed(0)
+    vq = VectorQuantizer(32, 4, beta=1.0, decay=0.5, dead_threshold=0.5)
+    h = torch.randn(256, 4, requires_grad=True)
+    z, idx, loss = vq(h)
+    (z.sum() + loss).backward()
+    assert h.grad is not None and torch.isfinite(h.grad).all()
+    assert torch.equal(vq.lookup(idx), vq.codebook[idx])
+    # Feed only one cluster for a while: unused codes restart onto the data instead of staying stale.
+    for _ in range(20):
+        vq(torch.randn(64, 4) * 0.01 + 5.0)
+    assert (vq.codebook - 5.0).abs().max(1).values.lt(1.0).float().mean() > 0.9
+
+
+def test_start_frame_scale_floor():
+    hist = np.array([[[0.0, 0.0], [0.01, 0.0]]])
+    _, _, scale = start_frame(hist, GEO)
+    assert scale[0] == GEO.scale_floor

@@ -1,0 +1,47 @@
+import numpy as np
+import torch
+
+from model.chunking import decode_tokens
+from model.config import DataConfig
+from model.data.synthetic import synthetic_recordings
+from model.data.windows import make_windows
+from model.evaluate import EvalSpec, forecast_windows
+from model.metrics import min_ade_fde
+from model.policy import history_features, truncate_features
+
+
+def test_tiny_policy_beats_uniform_random_tokens(tiny_forecaster):
+    fc = tiny_forecaster
+    w = make_windows(synthetic_recordings(123, n_recordings=2), DataConfig(future_steps=12, min_future_steps=12))
+    w = w.select(np.arange(0, len(w), 3))
+    samples, _ = forecast_windows(fc, w, EvalSpec(future_steps=12, num_samples=8, seed=0))
+    rng = np.random.default_rng(0)
+    rand_tok = rng.integers(0, fc.codec.cfg.codebook_size, (len(w) * 8, 3))
+    hist = np.repeat(w.history, 8, 0)
+    rand = decode_tokens(hist, rand_tok, fc.table, fc.geo).reshape(len(w), 8, 12, 2)
+    ours, _ = min_ade_fde(samples, w.future)
+    baseline, _ = min_ade_fde(rand, w.future)
+    assert ours < 0.7 * baseline
+
+
+def test_truncated_features_equal_features_of_the_short_history():
+    rng = np.random.default_rng(1)
+    hist = np.cumsum(rng.normal(0.3, 0.1, (4, 8, 2)), 1)
+    ctx = rng.random((4, 8, 8))
+    full = history_features(hist, ctx, 8, 8, 0.04)
+    for keep in (2, 3, 5):
+        short = history_features(hist[:, -keep:], ctx[:, -keep:], 8, 8, 0.04)
+        np.testing.assert_allclose(truncate_features(full, np.full(4, keep)), short, atol=1e-12)
+
+
+def test_policy_loss_is_finite_and_backpropagates(tiny_forecaster):
+    pol = tiny_forecaster.policy
+    feats = torch.randn(6, 8, 5 + pol.cfg.context_dim)
+    bits = torch.randint(0, 2, (6, 3, pol.cfg.n_bits)).float() * 2 - 1
+    mask = torch.tensor([[1, 1, 1]] * 3 + [[1, 1, 0]] * 3, dtype=torch.bool)
+    pol.train()
+    loss = pol.loss(feats, bits, mask, torch.Generator().manual_seed(0))
+    loss.backward()
+    pol.eval()
+    pol.zero_grad(set_to_none=True)
+    assert torch.isfinite(loss)
