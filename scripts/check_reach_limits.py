@@ -25,7 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from model.config import ReachConfig  # noqa: E402
 from model.reach.field import ReachField  # noqa: E402
 from model.reach.guidance import select_sets, transition_values  # noqa: E402
-from model.reach.solver import build_cache, load_cache, save_cache  # noqa: E402
+from model.reach.solver import assemble_cache, build_cache, load_cache, save_cache, solve_set  # noqa: E402
 
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 DT = 0.4
@@ -76,6 +76,21 @@ def subset_field(field: ReachField, keep: list[int]) -> ReachField:
     return sub
 
 
+def shuffled_chunks(windows: np.ndarray, obs: int, seed: int = 0) -> np.ndarray:
+    """Negative control: each future chunk's steps taken from a random other window, chained on.
+
+    (N, obs+pred, 2) -> same shape; the history is kept. Like a random token sequence: every
+    transition joins two unrelated motions.
+    """
+    rng = np.random.default_rng(seed)
+    steps = np.diff(windows[:, obs - 1:], axis=1)  # (N, pred, 2) world displacements
+    mixed = steps.copy()
+    for c in range(0, steps.shape[1], CHUNK):
+        mixed[:, c:c + CHUNK] = steps[rng.permutation(len(steps)), c:c + CHUNK]
+    fut = windows[:, obs - 1:obs] + np.cumsum(mixed, axis=1)
+    return np.concatenate([windows[:, :obs], fut], axis=1)
+
+
 def pass_rate(field: ReachField, windows: np.ndarray, obs: int, margin: float) -> tuple[float, np.ndarray]:
     """Share of passing transitions and the per-set share of windows, over (N, obs+pred, 2) windows."""
     pts = torch.as_tensor(windows, dtype=torch.float32)
@@ -89,18 +104,58 @@ def pass_rate(field: ReachField, windows: np.ndarray, obs: int, margin: float) -
     return float(torch.cat(passed).float().mean()), usage
 
 
+def table_cells(field: ReachField, windows: dict[str, np.ndarray], args: argparse.Namespace,
+                margin: float) -> str:
+    """Per-scene, pooled and scene-mean pass rates (%), the same for shuffled chunks, and set use."""
+    row, neg, usage, n_all = [], [], np.zeros(field.n_sets), []
+    for s in SCENES:
+        rate, use = pass_rate(field, windows[s], args.obs, margin)
+        row.append(rate)
+        neg.append(pass_rate(field, shuffled_chunks(windows[s], args.obs), args.obs, margin)[0])
+        n_all.append(len(windows[s]))
+        usage = usage + use * len(windows[s])
+    usage /= sum(n_all)
+    cells = " | ".join(f"{100 * r:.1f}" for r in row)
+    use = "/".join(f"{100 * u:.0f}" for u in usage)
+    pooled, pooled_neg = np.average(row, weights=n_all), np.average(neg, weights=n_all)
+    return (f"{cells} | {100 * pooled:.1f} | {100 * np.mean(row):.1f} | {100 * pooled_neg:.1f} / "
+            f"{100 * np.mean(neg):.1f} | {use}")
+
+
+def build_default(path: Path, windows: dict[str, np.ndarray], args: argparse.Namespace) -> None:
+    """Build, time, save and check the cache of the ReachConfig defaults; print its table row."""
+    cfg = ReachConfig()
+    t0 = time.time()
+    solved = [solve_set(cfg, v, DT, CHUNK) for v in cfg.v_max]
+    seconds = time.time() - t0
+    flips = sum(int(((v <= 0) != (v.astype(np.float16) <= 0)).sum()) for v, _ in solved)
+    nodes = sum(v.size for v, _ in solved)
+    smallest = min(float(np.abs(v).min()) for v, _ in solved)
+    save_cache(str(path), assemble_cache(cfg, DT, solved))
+    print(f"default cache {path}: {path.stat().st_size / 1e6:.2f} MB, built in {seconds:.0f} s; "
+          f"float16 sign flips: {flips} of {nodes} nodes (smallest |V| {smallest:.1e})")
+    field = ReachField(load_cache(str(path)))
+    print(f"| {cfg.a_max} | {cfg.omega_max} | {'tube' if cfg.tube else 'slice'} | {cfg.v_max} | "
+          f"{cfg.speed_margin} | {table_cells(field, windows, args, cfg.speed_margin)} |")
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-dir", type=Path, required=True)
     p.add_argument("--obs", type=int, default=8)
     p.add_argument("--pred", type=int, default=12)
     p.add_argument("--limits", nargs="+", help="a_max,omega_max pairs",
-                   default=["0.5,1.0", "1.0,2.0", "1.5,1.5", "1.5,2.0", "1.5,3.0", "2.0,2.0"])
-    p.add_argument("--sets", nargs="+", default=["1.0,2.0,3.0", "1.5,3.0", "3.0"], help="v_max set lists")
+                   default=["0.5,1.0", "1.0,1.5", "1.0,2.0", "1.5,2.0", "2.0,2.0", "1.5,3.0", "2.0,3.0"])
+    p.add_argument("--sets", nargs="+", default=["1.0,2.0,3.0", "1.0,1.5,2.0", "1.5,3.0", "3.0"],
+                   help="v_max set lists")
     p.add_argument("--modes", nargs="+", default=["slice", "tube"], choices=["slice", "tube"])
-    p.add_argument("--tube-limits", nargs="*", default=None, help="limits to also run as tube (default: all)")
-    p.add_argument("--margin", type=float, default=ReachConfig.speed_margin)
+    p.add_argument("--tube-limits", nargs="*", default=["0.5,1.0", "1.0,2.0", "1.5,2.0"],
+                   help="the limits that also run as a tube")
+    p.add_argument("--margins", nargs="+", type=float, default=[ReachConfig.speed_margin],
+                   help="speed margins (m/s) for picking a set from the history")
     p.add_argument("--cache-dir", type=Path, default=Path("/tmp/reach_cache"))
+    p.add_argument("--build-default", type=Path, default=None,
+                   help="only build the ReachConfig defaults' cache to this path, report size/time/flips")
     return p.parse_args(argv)
 
 
@@ -108,11 +163,14 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     args.cache_dir.mkdir(parents=True, exist_ok=True)
     windows = {s: scene_windows(args.data_dir, s, args.obs + args.pred) for s in SCENES}
+    if args.build_default is not None:
+        build_default(args.build_default, windows, args)
+        return
     set_lists = [tuple(float(v) for v in s.split(",")) for s in args.sets]
     all_v = tuple(sorted({v for s in set_lists for v in s}))
-    print("| a_max | omega_max | mode | v_max sets | " + " | ".join(SCENES)
-          + " | pooled | scene mean | set use |")
-    print("|---" * (len(SCENES) + 7) + "|")
+    print("| a_max | omega_max | mode | v_max sets | margin | " + " | ".join(SCENES)
+          + " | pooled | scene mean | shuffled: pooled / mean | set use % |")
+    print("|---" * (len(SCENES) + 9) + "|")
     for lim in args.limits:
         a, w = (float(x) for x in lim.split(","))
         for mode in args.modes:
@@ -122,17 +180,9 @@ def main(argv: list[str] | None = None) -> None:
             field, secs = get_field(cfg, args.cache_dir)
             for sets in set_lists:
                 sub = subset_field(field, [all_v.index(v) for v in sets])
-                row, usage, n_all, n_pass = [], np.zeros(len(sets)), 0, 0.0
-                for s in SCENES:
-                    rate, use = pass_rate(sub, windows[s], args.obs, args.margin)
-                    row.append(rate)
-                    n = len(windows[s]) * (args.pred // CHUNK)
-                    n_all, n_pass, usage = n_all + n, n_pass + rate * n, usage + use * len(windows[s])
-                usage /= sum(len(x) for x in windows.values())
-                cells = " | ".join(f"{100 * r:.1f}" for r in row)
-                use = "/".join(f"{100 * u:.0f}" for u in usage)
-                print(f"| {a} | {w} | {mode} | {sets} | {cells} | {100 * n_pass / n_all:.1f} | "
-                      f"{100 * np.mean(row):.1f} | {use} |", flush=True)
+                for margin in args.margins:
+                    cells = table_cells(sub, windows, args, margin)
+                    print(f"| {a} | {w} | {mode} | {sets} | {margin} | {cells} |", flush=True)
             if secs:
                 print(f"<!-- built {len(all_v)} sets in {secs:.0f} s -->", flush=True)
 

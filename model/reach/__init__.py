@@ -1,0 +1,9 @@
+"""Reachability: the extended Dubins car, offline backward reachable sets, and guidance.
+
+- ``dynamics``: ``DubinsLimits``, numpy step/rollout, ``states_from_positions`` (torch).
+- ``solver``: ``build_cache`` / ``save_cache`` / ``load_cache`` (numpy + scipy, offline).
+- ``field``: ``ReachField``, the cached grids in memory with a differentiable 4-D lookup.
+- ``guidance``: ``feasibility_hard``, ``soft_log_feasibility``, ``select_sets``, ``make_guidance``.
+
+Nothing is imported here, so that importing the package stays cheap.
+"""

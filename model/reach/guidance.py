@@ -66,8 +66,8 @@ def transition_values(field: ReachField, history: torch.Tensor, future: torch.Te
     if history_lengths is not None:  # point index of a state is state_idx+1; its predecessor must be valid
         first_valid = (h - history_lengths.to(dev)).view(b, 1, 1)
         valid = valid & (state_idx.unsqueeze(0) >= first_valid)
-    gather = lambda idx: states[:, idx.clamp_min(0).reshape(-1)]  # noqa: E731  (B, tau*C, 4)
-    s, t = gather(state_idx), gather(target_idx)
+    s = states[:, state_idx.clamp_min(0).reshape(-1)]  # (B, tau*C, 4); invalid rows are masked later
+    t = states[:, target_idx.reshape(-1)]
     n = tau * chunk_steps
     v = field.value(s.reshape(-1, 4), t.reshape(-1, 4),
                     set_index.view(b, 1).expand(b, n).reshape(-1),
@@ -80,8 +80,11 @@ def feasibility_hard(field: ReachField, history: torch.Tensor, future: torch.Ten
                      history_lengths: torch.Tensor | None = None) -> torch.Tensor:
     """Share of passing transitions, (B,) in [0, 1]; history (B, H, 2), future (B, tau*C, 2).
 
-    Includes the history -> first chunk transition (see the module docstring, item 2).
+    Includes the history -> first chunk transition (see the module docstring, item 2). Points after
+    the last whole chunk are not checked; with no whole chunk the result is 1.
     """
+    if future.shape[1] < chunk_steps:  # no whole token: nothing to check
+        return history.new_ones(history.shape[0])
     with torch.no_grad():
         v, valid = transition_values(field, history, future, set_index, chunk_steps, history_lengths)
         passed = ((v <= 0) | ~valid).all(dim=2)
@@ -95,6 +98,8 @@ def soft_log_feasibility(field: ReachField, history: torch.Tensor, future: torch
 
     history (B, H, 2), future (B, tau*C, 2) world points; softness eps in the unit of V (m).
     """
+    if future.shape[1] < chunk_steps:
+        return future.sum(dim=(1, 2)) * 0.0  # log 1, still attached to the graph
     v, valid = transition_values(field, history, future, set_index, chunk_steps, history_lengths)
     logs = F.logsigmoid(-v / softness) * valid.to(v.dtype)
     return logs.sum(dim=2).mean(dim=1)

@@ -192,18 +192,21 @@ def build_cache(cfg: ReachConfig, dt: float, chunk_steps: int,
     if list(sets) != sorted(sets):
         raise ValueError("ReachConfig.v_max must be ascending")
     bar = tqdm(total=len(sets) * chunk_steps * cfg.substeps, desc="BRS", disable=not progress)
-    vals, ext = [], []
-    for v_max in sets:
-        v, e = solve_set(cfg, v_max, dt, chunk_steps, bar)
-        vals.append(v)
-        ext.append(e)
+    solved = [solve_set(cfg, v_max, dt, chunk_steps, bar) for v_max in sets]
     bar.close()
+    return assemble_cache(cfg, dt, solved)
+
+
+def assemble_cache(cfg: ReachConfig, dt: float,
+                   solved: list[tuple[np.ndarray, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The cache dict of ``build_cache`` from the (values, extents) of ``solve_set`` per v_max set."""
+    sets = tuple(float(v) for v in cfg.v_max)
     tols = [tolerances(cfg, v) for v in sets]
     f32 = np.float32
     return {
-        "values": np.stack(vals).astype(np.float16),
+        "values": np.stack([v for v, _ in solved]).astype(np.float16),
         "v_max": np.array(sets, f32),
-        "extent": np.stack(ext).astype(f32),
+        "extent": np.stack([e for _, e in solved]).astype(f32),
         "radius": np.array([t.radius for t in tols], f32),
         "speed_tol": np.array([t.along for t in tols], f32),
         "across_tol_min": np.array([t.across_min for t in tols], f32),

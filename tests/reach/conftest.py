@@ -1,11 +1,12 @@
-"""A small synthetic BRS cache, built once per test session (a few seconds)."""
+"""A small synthetic BRS cache, solved once per test session (a few seconds)."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from model.config import ReachConfig
-from model.reach.solver import build_cache
+from model.reach.solver import assemble_cache, solve_set
 
 DT = 0.4
 CHUNK = 3
@@ -18,5 +19,11 @@ def small_cfg() -> ReachConfig:
 
 
 @pytest.fixture(scope="session")
-def small_cache(small_cfg: ReachConfig) -> dict:
-    return build_cache(small_cfg, DT, CHUNK, progress=False)
+def small_solved(small_cfg: ReachConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """float32 (values, extents) per v_max set, as solve_set returns them."""
+    return [solve_set(small_cfg, v, DT, CHUNK) for v in small_cfg.v_max]
+
+
+@pytest.fixture(scope="session")
+def small_cache(small_cfg: ReachConfig, small_solved) -> dict:
+    return assemble_cache(small_cfg, DT, small_solved)

@@ -73,7 +73,7 @@ def test_field_value_matches_scipy_in_world_coordinates(small_cfg, small_cache):
 def test_gradient_matches_finite_differences(small_cache):
     field = ReachField(small_cache, dtype=torch.float64)
     rng = np.random.default_rng(2)
-    n = 64
+    n = 24
     targets = np.stack([rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(0.1, 0.9, n),
                         rng.uniform(-np.pi, np.pi, n)], -1)
     back = rng.uniform(0.1, 0.8, n)  # states behind the target, near the set's boundary

@@ -10,7 +10,7 @@ import torch
 
 from model.reach.dynamics import DubinsLimits, step
 from model.reach.field import ReachField
-from model.reach.solver import build_cache, grid_axes, grid_states, load_cache, save_cache, solve_set
+from model.reach.solver import build_cache, grid_axes, load_cache, save_cache
 from tests.reach.conftest import CHUNK, DT
 
 
@@ -91,8 +91,8 @@ def test_nothing_beyond_top_speed_reach_is_inside(small_cfg, small_cache):
             assert (_query(field, local, v0, k, i, rng) > 0).all()
 
 
-def test_float16_storage_flips_no_sign(small_cfg):
-    v32, _ = solve_set(small_cfg, small_cfg.v_max[0], DT, CHUNK)
+def test_float16_storage_flips_no_sign(small_solved):
+    v32 = np.stack([v for v, _ in small_solved])
     v16 = v32.astype(np.float16).astype(np.float32)
     flips = int(((v32 <= 0) != (v16 <= 0)).sum())
     assert flips == 0, f"{flips} of {v32.size} nodes change side in float16"
@@ -110,20 +110,15 @@ def test_cache_round_trip(tmp_path, small_cache):
         np.testing.assert_array_equal(back[key], val)
 
 
-def test_set_grows_with_time_and_target_is_inside(small_cfg, small_cache):
-    vals = small_cache["values"].astype(np.float32)
-    inside = (vals <= 0).mean(axis=(3, 4, 5, 6))  # (S, n_v0, K) share of nodes inside
-    assert (inside > 0).all()
-    # the state that drives straight at the target's speed is inside every slice
+def test_straight_drive_at_target_speed_is_inside(small_cfg, small_cache):
+    """The state k*dt behind the target, at its speed and heading, reaches it: inside every slice."""
+    field = ReachField(small_cache, dtype=torch.float64)
+    assert ((small_cache["values"] <= 0).mean(axis=(3, 4, 5, 6)) > 0).all()  # no slice is empty
     for i, v_max in enumerate(small_cfg.v_max):
-        for k in range(1, CHUNK + 1):
-            axes = grid_axes(small_cfg, v_max, float(small_cache["extent"][i, k - 1]))
-            states = grid_states(axes)
-            assert states.shape[-1] == 4
-            b = small_cfg.n_v0 // 2
+        for b in range(small_cfg.n_v0):
             v0 = v_max * b / (small_cfg.n_v0 - 1)
-            local = np.array([[-v0 * k * DT, 0.0, v0, 0.0]])
-            field = ReachField(small_cache, dtype=torch.float64)
-            val = field.local_value(torch.as_tensor(local), torch.tensor([v0], dtype=torch.float64),
-                                    torch.tensor([i]), torch.tensor([k - 1]))[0]
-            assert float(val) < 0
+            for k in range(1, CHUNK + 1):
+                local = torch.tensor([[-v0 * k * DT, 0.01, v0, 0.0]], dtype=torch.float64)
+                val = field.local_value(local, torch.tensor([v0], dtype=torch.float64), torch.tensor([i]),
+                                        torch.tensor([k - 1]))[0]
+                assert float(val) < 0, (i, b, k)
