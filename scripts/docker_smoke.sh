@@ -2,7 +2,8 @@
 # Build the image with podman (see shared/notes/containers.md), run it on 127.0.0.1, check /readyz and
 # one forecast, check it runs as non-root and stops cleanly on SIGTERM, then clean up.
 #
-#   scripts/docker_smoke.sh            # env: PORT (18080), IMAGE (localhost/reachcast:smoke), PYTHON
+#   scripts/docker_smoke.sh    # env: PORT (18080), IMAGE (localhost/reachcast:smoke), PYTHON,
+#                              #      CHECKPOINT (a checkpoint directory to mount instead of the shipped one)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PORT=${PORT:-18080}
@@ -17,7 +18,7 @@ cleanup() {
   rm -rf "$WORK" .whl/torch-*.whl
 }
 trap cleanup EXIT
-log() { printf '[smoke %s] %s\n' "$(date +%T)" "$*"; }
+log() { printf '[smoke %s] %s\n' "$(date +%T)" "$*" >&2; }  # stderr: log works inside $(...)
 
 install_podman() {
   command -v podman >/dev/null && return
@@ -56,13 +57,16 @@ torch_wheel() {
 }
 
 checkpoint_args() {
-  # The shipped checkpoint if there is one; else a tiny one built here and mounted read-only.
-  if [[ -f model/weights/default/manifest.json ]]; then return; fi
-  log "no shipped checkpoint: building the tiny one"
-  "$PYTHON" -c "import sys; from model.train import build_tiny_checkpoint; build_tiny_checkpoint(sys.argv[1])" \
-    "$WORK/ckpt" >/dev/null
-  chmod -R a+rX "$WORK/ckpt"
-  echo "-v $WORK/ckpt:/ckpt:ro -e REACHCAST_CHECKPOINT=/ckpt"
+  # $CHECKPOINT if set; else the shipped checkpoint if there is one; else a tiny one built here.
+  local dir=${CHECKPOINT:-}
+  if [[ -z "$dir" ]]; then
+    [[ -f model/weights/default/manifest.json ]] && return
+    log "no shipped checkpoint: building the tiny one"
+    dir=$WORK/ckpt
+    "$PYTHON" -c "import sys; from model.train import build_tiny_checkpoint as b; b(sys.argv[1])" "$dir" >/dev/null
+  fi
+  cp -r "$dir" "$WORK/mounted" && chmod -R a+rX "$WORK/mounted"  # readable by the non-root user
+  echo "-v $WORK/mounted:/ckpt:ro -e REACHCAST_CHECKPOINT=/ckpt"
 }
 
 wait_ready() {
