@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -29,7 +30,11 @@ def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
 
 
 def run_serve(args: argparse.Namespace) -> int:
-    """Serve until SIGINT/SIGTERM; uvicorn then stops accepting and lets requests in flight finish."""
+    """Serve until SIGINT/SIGTERM; uvicorn then stops accepting and lets requests in flight finish.
+
+    Exit codes: 0 after a stop by SIGTERM, 130 after Ctrl+C (SIGINT), 2 for a bad setting, 3 when the
+    service cannot start (a missing, corrupt or tampered checkpoint; the log says which).
+    """
     import uvicorn  # imported here: building the parser stays cheap
 
     from service.app import create_app
@@ -45,11 +50,22 @@ def run_serve(args: argparse.Namespace) -> int:
     config = uvicorn.Config(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
                             timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, access_log=False)
     server = uvicorn.Server(config)
+    stopped_by: list[int] = []
+    # uvicorn shuts down gracefully on SIGTERM/SIGINT, then restores the previous handlers and raises the
+    # signal again; with Python's defaults that kills the process (exit 143, or a KeyboardInterrupt
+    # traceback) after a clean stop. These handlers take that second delivery, so a stop exits normally.
+    previous = {sig: signal.signal(sig, lambda sig, _frame: stopped_by.append(sig))
+                for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         server.run()
     except SystemExit as exc:  # uvicorn exits with 3 when the lifespan fails (say, a bad checkpoint)
         return exc.code if isinstance(exc.code, int) else 1
-    return 0 if server.started else 3
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if not server.started:
+        return 3
+    return 130 if signal.SIGINT in stopped_by else 0  # 130: the shell's code for a stop by Ctrl+C
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictFloat
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictFloat, model_validator
 
 COORD_LIMIT = 1e6  # meters; API.md rejects coordinates whose absolute value is above this
 TIME_LIMIT = 1e10  # seconds; covers Unix times and keeps time spans finite
+MAX_UNKNOWN_KEYS = 50  # unknown keys named per object; the rest are dropped before validation
 
 
 
@@ -24,31 +25,46 @@ def _json_number(value: Any) -> Any:
     return value
 
 
+# Every request list stops at its first bad element (fail_fast): otherwise a 2 MB body of a million bad
+# numbers makes a million pydantic errors, which took 15 s and 1.3 GB before the first 50 were kept.
 # Numbers must be JSON numbers (not strings or booleans); ints are accepted as floats.
 JsonInt = Annotated[int, BeforeValidator(_json_number)]
 Coord = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
-Point = Annotated[list[Coord], Field(min_length=2, max_length=2, description="[x, y] in meters")]
-Track = Annotated[list[Point], Field(min_length=1, description="points oldest first, dt apart")]
+Point = Annotated[list[Coord], Field(min_length=2, max_length=2, fail_fast=True, description="[x, y] in meters")]
+Track = Annotated[list[Point], Field(min_length=1, fail_fast=True, description="points oldest first, dt apart")]
 Feature = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
 Time = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-TIME_LIMIT, le=TIME_LIMIT)]
 Token = Annotated[JsonInt, Field(ge=0, description="in [0, codebook_size)")]
+Row = Annotated[list[Feature], Field(fail_fast=True)]
+Rows = Annotated[list[Row], Field(fail_fast=True)]
+Times = Annotated[list[Time], Field(fail_fast=True)]
 
 
 class _Request(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _few_unknown_keys(cls, data: Any) -> Any:
+        # Each unknown key is an error; 150k of them in one body took 1.9 s and 150 MB to report.
+        # The first MAX_UNKNOWN_KEYS still get their 422, so a typo is named as before.
+        if not isinstance(data, dict) or len(data) <= len(cls.model_fields) + MAX_UNKNOWN_KEYS:
+            return data
+        unknown = [k for k in data if k not in cls.model_fields][:MAX_UNKNOWN_KEYS]
+        return {k: v for k, v in data.items() if k in cls.model_fields} | {k: data[k] for k in unknown}
+
 
 class AgentIn(_Request):
     id: Annotated[str, Field(min_length=1, max_length=128, description="unique within the request")]
     history: Annotated[Track, Field(description=">= min_history points; only the last obs_steps are used")]
-    timestamps: Annotated[list[Time] | None, Field(
+    timestamps: Annotated[Times | None, Field(
         description="one per history point, strictly increasing; the history is resampled to dt")] = None
-    context: Annotated[list[list[Feature]] | None, Field(
+    context: Annotated[Rows | None, Field(
         description='only with context_source "caller": one context_dim vector per history point')] = None
 
 
 class ForecastRequest(_Request):
-    agents: Annotated[list[AgentIn], Field(min_length=1, description="1 .. limits.max_agents")]
+    agents: Annotated[list[AgentIn], Field(min_length=1, fail_fast=True, description="1 .. limits.max_agents")]
     num_samples: Annotated[JsonInt, Field(ge=1, description="1 .. limits.max_samples")] = 20
     num_tokens: Annotated[JsonInt | None, Field(
         ge=1, description="1 .. max_tokens; null: default_tokens")] = None
@@ -64,26 +80,29 @@ class NeighborIn(_Request):
     future: Track
 
 
+Neighbors = Annotated[list[NeighborIn], Field(fail_fast=True)]
+
+
 class EncodeItemIn(_Request):
     history: Annotated[Track, Field(description=">= min_history points: the starting state")]
     future: Annotated[Track, Field(description="k * chunk_steps points after the history, dt apart")]
-    context: Annotated[list[list[Feature]] | None, Field(
+    context: Annotated[Rows | None, Field(
         description='only with context_source "caller": one context_dim vector per future point')] = None
-    neighbors: Annotated[list[NeighborIn] | None, Field(
+    neighbors: Annotated[Neighbors | None, Field(
         description='only with context_source "neighbors": other agents over the same instants')] = None
 
 
 class EncodeRequest(_Request):
-    items: Annotated[list[EncodeItemIn], Field(min_length=1, description="1 .. limits.max_agents")]
+    items: Annotated[list[EncodeItemIn], Field(min_length=1, fail_fast=True, description="1 .. limits.max_agents")]
 
 
 class DecodeItemIn(_Request):
     history: Track
-    tokens: Annotated[list[Token], Field(min_length=1)]
+    tokens: Annotated[list[Token], Field(min_length=1, fail_fast=True)]
 
 
 class DecodeRequest(_Request):
-    items: Annotated[list[DecodeItemIn], Field(min_length=1, description="1 .. limits.max_agents")]
+    items: Annotated[list[DecodeItemIn], Field(min_length=1, fail_fast=True, description="1 .. limits.max_agents")]
 
 
 # ---------------------------------------------------------------- responses
