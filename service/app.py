@@ -24,24 +24,42 @@ logger = logging.getLogger("reachcast.service")
 API_VERSION = "1"
 
 
-def _lifespan(svc: ModelService):  # noqa: ANN202
+def _lifespan(svc: ModelService, grpc_host: str, grpc_port: int | None):  # noqa: ANN202
     @asynccontextmanager
-    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
             await svc.start()
+            frontend = await _start_grpc(svc, grpc_host, grpc_port)
         except Exception as exc:
-            # A missing, corrupt or tampered checkpoint stops the server here, with the reason.
+            # A missing, corrupt or tampered checkpoint (or a gRPC port in use) stops the server here.
             logger.error("cannot start: %s", exc)
+            await svc.stop()
             raise
+        app.state.grpc_port = None if frontend is None else frontend.port
         warm = asyncio.create_task(_warm_up(svc), name="reachcast-warmup")
+        if frontend is not None:
+            frontend.follow(warm)
         try:
             yield
         finally:
-            # uvicorn has finished the requests in flight by now; drain the queue, then stop the thread.
-            await warm
-            await svc.stop()
+            # uvicorn has finished the HTTP requests in flight by now; gRPC's get their grace period, and
+            # only then is the queue drained and the model thread stopped (both protocols use them).
+            try:
+                if frontend is not None:
+                    await frontend.stop()
+            finally:
+                await warm
+                await svc.stop()
 
     return lifespan
+
+
+async def _start_grpc(svc: ModelService, host: str, port: int | None):  # noqa: ANN202
+    if port is None:
+        return None
+    from service.grpc_server import GrpcFrontend  # imported here: HTTP-only serving never loads grpc
+
+    return await GrpcFrontend.start(svc, host, port)
 
 
 async def _warm_up(svc: ModelService) -> None:
@@ -51,15 +69,19 @@ async def _warm_up(svc: ModelService) -> None:
         logger.exception("warm-up failed; /readyz stays 503")
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """A new app serving ``settings`` (default: from the environment)."""
+def create_app(settings: Settings | None = None, *, grpc_port: int | None = None,
+               grpc_host: str = "127.0.0.1") -> FastAPI:
+    """A new app serving ``settings`` (default: from the environment). With ``grpc_port`` (0: any free port,
+    found in ``app.state.grpc_port`` once started) its lifespan also serves the gRPC API on the same
+    ModelService, so both protocols share one Forecaster and one micro-batcher."""
     settings = settings or Settings.from_env()
     metrics = Metrics()
     svc = ModelService(settings, metrics)
     auth = [Depends(bearer_auth(settings.api_key))] if settings.api_key else []
-    app = FastAPI(title="reachcast", version=API_VERSION, lifespan=_lifespan(svc),
+    app = FastAPI(title="reachcast", version=API_VERSION, lifespan=_lifespan(svc, grpc_host, grpc_port),
                   description="Human-trajectory forecasting: HAQ tokens, diffusion, reachability guidance.")
     app.state.service = svc
+    app.state.grpc_port = None
     app.include_router(health)
     app.include_router(v1, dependencies=auth)
     install_handlers(app)

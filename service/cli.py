@@ -1,4 +1,4 @@
-"""``reachcast serve``: run the HTTP service with uvicorn.
+"""``reachcast serve``: run the HTTP service with uvicorn, and with ``--grpc-port`` the gRPC API beside it.
 
 ``add_serve_parser(subparsers)`` adds the sub-command to the project's ``reachcast`` parser and
 ``run_serve(args)`` runs it; ``main(argv)`` is a standalone entry point for the same thing.
@@ -17,16 +17,26 @@ GRACEFUL_SHUTDOWN_S = 30  # on SIGTERM, requests in flight get this long to fini
 
 def add_serve_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
-        "serve", help="serve the HTTP API",
-        description="Serve the reachcast HTTP API (other settings: REACHCAST_* variables).")
+        "serve", help="serve the HTTP API (and gRPC with --grpc-port)",
+        description="Serve the reachcast HTTP API, and optionally the gRPC API on the same model and batcher "
+                    "(other settings: REACHCAST_* variables).")
     parser.add_argument("--checkpoint", default=None,
                         help="checkpoint path (default: $REACHCAST_CHECKPOINT, else the shipped checkpoint)")
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8000, help="port (default 8000)")
+    parser.add_argument("--grpc-port", type=_port, default=None, metavar="N",
+                        help="also serve gRPC on this port, same host (default: HTTP only)")
     parser.add_argument("--log-level", default="info",
                         choices=["critical", "error", "warning", "info", "debug"])
     parser.set_defaults(func=run_serve)
     return parser
+
+
+def _port(text: str) -> int:
+    port = int(text)
+    if not 0 < port < 65536:
+        raise argparse.ArgumentTypeError(f"{text} is not a port (1 .. 65535)")
+    return port
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -47,7 +57,8 @@ def run_serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"reachcast serve: {exc}", file=sys.stderr)
         return 2
-    config = uvicorn.Config(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
+    app = create_app(settings, grpc_port=args.grpc_port, grpc_host=args.host)
+    config = uvicorn.Config(app, host=args.host, port=args.port, log_level=args.log_level,
                             timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, access_log=False)
     server = uvicorn.Server(config)
     stopped_by: list[int] = []

@@ -1,0 +1,260 @@
+"""The gRPC front end (``reachcast.v1.Reachcast`` plus ``grpc.health.v1.Health``), beside the HTTP one.
+
+It runs as a ``grpc.aio`` server in the HTTP app's event loop and calls the same ``ModelService``, so both
+protocols share one Forecaster and one micro-batcher: a gRPC and an HTTP forecast that arrive together are
+merged into one model call. Validation is the HTTP code (``service.grpc_convert``); every ``ProblemError`` the
+HTTP API would answer becomes a gRPC status with google.rpc details (``status_of``):
+
+    422 -> INVALID_ARGUMENT + BadRequest (one FieldViolation per bad field, protobuf field paths)
+    401 -> UNAUTHENTICATED                 503 full queue -> RESOURCE_EXHAUSTED + RetryInfo + retry-after
+    503 deadline -> DEADLINE_EXCEEDED      503 other (loading, shutting down) -> UNAVAILABLE + RetryInfo
+    anything else -> INTERNAL, with the traceback in the log only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from typing import Any, TypeVar
+
+import grpc
+from google.protobuf import duration_pb2
+from google.rpc import error_details_pb2, status_pb2
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from prometheus_client import Counter, Histogram
+
+from service.batcher import QueueFull
+from service.convert import decode_inputs, encode_inputs, forecast_input
+from service.errors import TYPE_BASE, ProblemError
+from service.grpc_convert import (
+    decode_request,
+    decode_response,
+    encode_request,
+    encode_response,
+    field_path,
+    forecast_request,
+    forecast_response,
+    model_info_response,
+)
+from service.metrics import LATENCY_BUCKETS
+from service.model_service import ModelService, draw_seed
+from service.proto import reachcast_pb2 as pb
+from service.proto import reachcast_pb2_grpc as pb_grpc
+
+logger = logging.getLogger("reachcast.grpc")
+T = TypeVar("T")
+SERVICE_NAME = "reachcast.v1.Reachcast"
+GRACE_S = 30.0  # on shutdown, calls in flight get this long to finish (as HTTP's graceful shutdown)
+STATUS_DETAILS_KEY = "grpc-status-details-bin"  # where gRPC carries a serialised google.rpc.Status
+ERROR_DOMAIN = "reachcast.dev"
+Metadata = tuple[tuple[str, str | bytes], ...]
+
+
+def _code(exc: ProblemError) -> grpc.StatusCode:
+    if exc.status == 422:
+        return grpc.StatusCode.INVALID_ARGUMENT
+    if exc.status == 401:
+        return grpc.StatusCode.UNAUTHENTICATED
+    if exc.status == 503 and exc.kind == "deadline-exceeded":
+        return grpc.StatusCode.DEADLINE_EXCEEDED
+    if exc.status == 503:
+        # ModelService raises the 503 "from None", which keeps the batcher's exception as __context__:
+        # only a full queue is RESOURCE_EXHAUSTED; a service still loading or shutting down is UNAVAILABLE.
+        full = isinstance(exc.__context__, QueueFull)
+        return grpc.StatusCode.RESOURCE_EXHAUSTED if full else grpc.StatusCode.UNAVAILABLE
+    return grpc.StatusCode.INTERNAL
+
+
+def _message(exc: ProblemError) -> str:
+    if not exc.errors:
+        return exc.detail
+    # The HTTP detail names the first field HTTP-style; say it with the protobuf path instead.
+    first = exc.errors[0]
+    more = f" (and {len(exc.errors) - 1} more)" if len(exc.errors) > 1 else ""
+    return f"{field_path(first['loc'])}: {first['msg']}{more}"
+
+
+def status_of(exc: ProblemError) -> tuple[grpc.StatusCode, str, Metadata]:
+    """The gRPC code, message and trailing metadata (rich status details included) of a problem."""
+    code, message = _code(exc), _message(exc)
+    kind = exc.kind or "error"
+    details: list[Any] = [error_details_pb2.ErrorInfo(
+        reason=kind.upper().replace("-", "_"), domain=ERROR_DOMAIN,
+        metadata={"http_status": str(exc.status), "type": TYPE_BASE + kind})]
+    metadata: list[tuple[str, str | bytes]] = []
+    if exc.errors:
+        violations = [error_details_pb2.BadRequest.FieldViolation(field=field_path(e["loc"]), description=e["msg"])
+                      for e in exc.errors]
+        details.append(error_details_pb2.BadRequest(field_violations=violations))
+        metadata.append(("reachcast-field", field_path(exc.errors[0]["loc"])))
+    retry = exc.headers.get("Retry-After")
+    if retry is not None:
+        details.append(error_details_pb2.RetryInfo(retry_delay=duration_pb2.Duration(seconds=int(retry))))
+        metadata.append(("retry-after", retry))
+    if code == grpc.StatusCode.UNAUTHENTICATED:
+        metadata.append(("www-authenticate", "Bearer"))
+    status = status_pb2.Status(code=code.value[0], message=message)
+    for d in details:
+        status.details.add().Pack(d)
+    metadata.append((STATUS_DETAILS_KEY, status.SerializeToString()))
+    return code, message, tuple(metadata)
+
+
+class _CallMetrics:
+    """gRPC call counts and latencies, in the app's own registry so that /metrics shows both protocols."""
+
+    def __init__(self, svc: ModelService) -> None:
+        r = svc.metrics.registry
+        self.calls = Counter("reachcast_grpc_requests", "gRPC calls answered", ["method", "code"], registry=r)
+        self.latency = Histogram("reachcast_grpc_request_duration_seconds", "gRPC call latency", ["method"],
+                                 buckets=LATENCY_BUCKETS, registry=r)
+
+    def observe(self, method: str, code: grpc.StatusCode, seconds: float) -> None:
+        self.calls.labels(method, code.name).inc()
+        self.latency.labels(method).observe(seconds)
+
+
+class ReachcastServicer(pb_grpc.ReachcastServicer):
+    def __init__(self, svc: ModelService, metrics: _CallMetrics) -> None:
+        self._svc = svc
+        self._metrics = metrics
+
+    async def _answer(self, method: str, context: grpc.aio.ServicerContext, work: Awaitable[T]) -> T:
+        start = time.perf_counter()
+        try:
+            reply = await work
+        except ProblemError as exc:
+            problem = exc
+        except Exception:
+            logger.exception("unhandled error in gRPC %s", method)
+            problem = ProblemError(500, "internal error; the incident was logged", kind="internal-error")
+        else:
+            self._metrics.observe(method, grpc.StatusCode.OK, time.perf_counter() - start)
+            return reply
+        code, message, metadata = status_of(problem)
+        self._metrics.observe(method, code, time.perf_counter() - start)
+        await context.abort(code, message, trailing_metadata=metadata)
+        raise AssertionError("unreachable: abort raises")
+
+    async def Forecast(self, request: pb.ForecastRequest, context: grpc.aio.ServicerContext) -> Any:  # noqa: N802
+        return await self._answer("Forecast", context, self._forecast(request))
+
+    async def Encode(self, request: pb.EncodeRequest, context: grpc.aio.ServicerContext) -> Any:  # noqa: N802
+        return await self._answer("Encode", context, self._encode(request))
+
+    async def Decode(self, request: pb.DecodeRequest, context: grpc.aio.ServicerContext) -> Any:  # noqa: N802
+        return await self._answer("Decode", context, self._decode(request))
+
+    async def ModelInfo(self, request: pb.ModelInfoRequest, context: grpc.aio.ServicerContext) -> Any:  # noqa: N802
+        return await self._answer("ModelInfo", context, self._model_info())
+
+    async def _forecast(self, request: pb.ForecastRequest) -> pb.ForecastResponse:
+        svc, spec = self._svc, self._spec()
+        body = forecast_request(request)
+        seed = draw_seed() if body.seed is None else body.seed  # as the HTTP route does
+        result, timing = await svc.forecast(forecast_input(body, spec, seed))
+        return forecast_response(result, body, seed=seed, version=svc.info()["version"], dt=spec.dt, timing=timing)
+
+    async def _encode(self, request: pb.EncodeRequest) -> pb.EncodeResponse:
+        results = await self._svc.encode(encode_inputs(encode_request(request), self._spec()))
+        return encode_response(results)
+
+    async def _decode(self, request: pb.DecodeRequest) -> pb.DecodeResponse:
+        histories, tokens = decode_inputs(decode_request(request), self._spec())
+        return decode_response(await self._svc.decode(histories, tokens))
+
+    async def _model_info(self) -> pb.ModelInfoResponse:
+        self._spec()
+        return model_info_response(self._svc.info())
+
+    def _spec(self) -> Any:
+        if self._svc.spec is None:  # the frontend starts after loading, so this is only a safety net
+            raise ProblemError(503, "the model is still loading", headers={"Retry-After": "1"}, kind="not-ready")
+        return self._svc.spec
+
+
+class BearerAuth(grpc.aio.ServerInterceptor):
+    """Every Reachcast call needs metadata ``authorization: Bearer <key>``; health checks stay open."""
+
+    def __init__(self, api_key: str, metrics: _CallMetrics) -> None:
+        self._expected = api_key.encode("utf-8")
+        self._metrics = metrics
+        self._deny = grpc.unary_unary_rpc_method_handler(self._refuse)
+
+    def _allowed(self, metadata: Any) -> bool:
+        value = next((v for k, v in metadata or () if k == "authorization"), "")
+        scheme, _, given = (value if isinstance(value, str) else "").partition(" ")
+        # compare_digest on bytes even when the scheme is wrong: the timing says nothing about the key.
+        match = hmac.compare_digest(given.encode("utf-8"), self._expected)
+        return scheme.lower() == "bearer" and match
+
+    async def intercept_service(self, continuation: Callable, details: grpc.HandlerCallDetails) -> Any:
+        if not details.method.startswith(f"/{SERVICE_NAME}/") or self._allowed(details.invocation_metadata):
+            return await continuation(details)
+        return self._deny
+
+    async def _refuse(self, _request: Any, context: grpc.aio.ServicerContext) -> None:
+        problem = ProblemError(401, "missing or wrong bearer token", kind="unauthorized")
+        code, message, metadata = status_of(problem)
+        self._metrics.observe("unauthenticated", code, 0.0)
+        await context.abort(code, message, trailing_metadata=metadata)
+
+
+def _address(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
+
+
+class GrpcFrontend:
+    """A started gRPC server on ``port``; ``follow(warm_up_task)`` turns health SERVING once warm-up is done."""
+
+    def __init__(self, svc: ModelService, server: grpc.aio.Server, health_servicer: Any, port: int) -> None:
+        self.svc = svc
+        self.server = server
+        self.health = health_servicer
+        self.port = port
+        self._follower: asyncio.Task | None = None
+
+    @classmethod
+    async def start(cls, svc: ModelService, host: str, port: int) -> GrpcFrontend:
+        """Bind ``host:port`` (0: a free port) and start serving; raises ``RuntimeError`` if it cannot bind."""
+        s = svc.settings
+        metrics = _CallMetrics(svc)
+        options = [("grpc.max_receive_message_length", s.max_body_bytes),  # the gRPC side of the 413
+                   ("grpc.so_reuseport", 0)]  # a port already taken must fail, not be silently shared
+        server = grpc.aio.server(interceptors=[BearerAuth(s.api_key, metrics)] if s.api_key else [],
+                                 options=options)
+        pb_grpc.add_ReachcastServicer_to_server(ReachcastServicer(svc, metrics), server)
+        checker = health.aio.HealthServicer()
+        health_pb2_grpc.add_HealthServicer_to_server(checker, server)
+        for name in ("", SERVICE_NAME):  # NOT_SERVING until warm-up, like /readyz
+            await checker.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+        address = _address(host, port)
+        try:
+            bound = server.add_insecure_port(address)
+        except RuntimeError as exc:
+            raise RuntimeError(f"cannot listen for gRPC on {address}: {exc}") from None
+        if bound == 0:
+            raise RuntimeError(f"cannot listen for gRPC on {address}")
+        await server.start()
+        logger.info("gRPC listening on %s", _address(host, bound))
+        return cls(svc, server, checker, bound)
+
+    def follow(self, warm_up: asyncio.Task) -> None:
+        self._follower = asyncio.create_task(self._serve_when_ready(warm_up), name="reachcast-grpc-health")
+
+    async def _serve_when_ready(self, warm_up: asyncio.Task) -> None:
+        await asyncio.wait([warm_up])  # wait, not await: a failed warm-up is logged by its owner
+        if self.svc.ready:
+            for name in ("", SERVICE_NAME):
+                await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+
+    async def stop(self, grace_s: float = GRACE_S) -> None:
+        """NOT_SERVING, refuse new calls, give those in flight ``grace_s`` to finish."""
+        if self._follower is not None:
+            self._follower.cancel()
+        await self.health.enter_graceful_shutdown()
+        await self.server.stop(grace_s)
+
