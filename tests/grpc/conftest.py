@@ -1,0 +1,38 @@
+"""One live HTTP + gRPC server on the tiny checkpoint, shared by the gRPC tests (startup is the slow part)."""
+
+from __future__ import annotations
+
+import pytest
+
+from clients.client import ReachcastClient
+from clients.grpc_client import GrpcClient
+from service.grpc_testing import LiveDualServer
+from service.settings import Settings
+
+MAX_AGENTS, MAX_SAMPLES, MAX_BODY = 4, 8, 20_000
+MAX_WAIT_MS = 100.0  # long enough that an HTTP and a gRPC request sent together share one model call
+
+
+@pytest.fixture(scope="package")
+def dual(tiny_checkpoint):
+    settings = Settings(checkpoint=str(tiny_checkpoint), max_agents=MAX_AGENTS, max_samples=MAX_SAMPLES,
+                        max_body_bytes=MAX_BODY, max_wait_ms=MAX_WAIT_MS)
+    with LiveDualServer(settings) as server:
+        yield server
+
+
+@pytest.fixture(scope="package")
+def http_client(dual):
+    with ReachcastClient(dual.url, retries=0) as client:
+        yield client
+
+
+@pytest.fixture(scope="package")
+def grpc_client(dual):
+    with GrpcClient(dual.grpc_target, retries=0) as client:
+        yield client
+
+
+@pytest.fixture(scope="package")
+def info(http_client):
+    return http_client.model()
