@@ -91,6 +91,8 @@ class GrpcApiError(ApiError):
                           for v in bad.field_violations]
             elif (wait := _unpack(detail, error_details_pb2.RetryInfo)) is not None:
                 retry = wait.retry_delay.ToTimedelta().total_seconds()
+        if code == grpc.StatusCode.RESOURCE_EXHAUSTED and retry is None and kind is None:
+            http = 413  # gRPC's own refusal of a message over the server's limit, not our full queue
         problem: Json = {"type": kind or "about:blank", "title": _title(http), "status": http, "detail": message}
         if errors:
             problem["errors"] = errors
