@@ -145,12 +145,14 @@ def encode_with(history, future, context, token_fn, table, geo: ChunkGeometry, c
     return np.stack(tokens, 1) if tokens else np.zeros((history.shape[0], 0), np.int64)
 
 
-def decode_soft(history: np.ndarray, chunks_rel: torch.Tensor, geo: ChunkGeometry) -> torch.Tensor:
-    """Differentiable chaining: normalised chunks ``(B, k, c, 2)`` after histories (B, T, 2) into world
-    points ``(B, k*c, 2)`` (float32). Headings are soft: the atan2 of the last displacement, blended
-    with the previous heading by a smooth gate on its length, so gradients stay finite.
+def decode_soft(frame: tuple[np.ndarray, np.ndarray, np.ndarray], chunks_rel: torch.Tensor,
+                geo: ChunkGeometry) -> torch.Tensor:
+    """Differentiable chaining: normalised chunks ``(B, k, c, 2)`` from start frames (origin (B, 2),
+    heading (B,), scale (B,); see ``start_frame``) into world points ``(B, k*c, 2)``. Headings are soft:
+    the atan2 of the last displacement, blended with the previous heading by a smooth gate on its
+    length, so gradients stay finite.
     """
-    o, h, s = (torch.as_tensor(a, dtype=chunks_rel.dtype) for a in start_frame(history, geo))
+    o, h, s = (torch.as_tensor(a, dtype=chunks_rel.dtype) for a in frame)
     out = []
     for j in range(chunks_rel.shape[1]):
         rel = chunks_rel[:, j] * s[:, None, None]

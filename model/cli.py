@@ -21,8 +21,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batches", type=int, default=400, help="batches per epoch at most (0: all)")
     p.add_argument("--denoiser", choices=("transformer", "mlp"), default="transformer")
     p.add_argument("--d-model", type=int, default=128)
-    p.add_argument("--prediction", choices=("sample", "epsilon"), default="sample",
-                   help="what the denoiser predicts (sample = clean bits, measured better here)")
+    p.add_argument("--prediction", choices=("codes", "sample", "epsilon"), default="codes",
+                   help="denoiser output: codes (code logits; measured best), sample (clean bits) or epsilon")
     p.add_argument("--plain-vq", action="store_true", help="plain VQ-VAE without the top (context) level")
     p.add_argument("--beam", type=int, default=16, help="beam width of the closed-loop encoding")
     p.add_argument("--future-steps", type=int, default=24, help="longest training future (steps)")
@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     from model.eval_cli import add_eval_parser
 
     add_eval_parser(sub)
+    from model.reach_cli import add_brs_parser
+
+    add_brs_parser(sub)
     try:
         from service.cli import add_serve_parser
     except ImportError:  # the service is optional for model-only installs

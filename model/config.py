@@ -72,7 +72,7 @@ class PolicyConfig:
     diffusion_steps: int = 10  # K in the paper
     max_tokens: int = 6  # longest token sequence the policy samples
     n_bits: int = 8  # log2(codebook_size)
-    prediction: str = "epsilon"  # what the denoiser predicts: "epsilon" (paper) or "sample"
+    prediction: str = "codes"  # denoiser output: "codes" (code logits -> clean bits), "sample" or "epsilon"
     obs_steps: int = 8  # history points the policy sees
     context_dim: int = 8  # social context features per step
     history_dropout: float = 0.5  # share of training windows whose history is truncated
@@ -84,7 +84,7 @@ class ReachConfig:
     a_max: float = 1.5  # m/s^2, bound on |dv/dt|
     omega_max: float = 2.0  # rad/s, bound on |dtheta/dt|
     extent_margin: float = 0.2  # slice k's (x, y) half width is (v_max*k*dt + target_radius)*(1 + margin)
-    nx: int = 33  # odd; grid points along x and y (only y >= 0 is stored: mirror symmetry)
+    nx: int = 31  # odd; grid points along x and y (only y >= 0 is stored: mirror symmetry)
     nv: int = 9  # grid points along speed, over [0, v_max]
     ntheta: int = 20  # even; grid points along heading (periodic)
     n_v0: int = 5  # target-speed bins per set, evenly spaced over [0, v_max]; interpolated between

@@ -23,11 +23,14 @@ class TransformerDenoiser(nn.Module):
         layer = nn.TransformerEncoderLayer(d, cfg.n_heads, 4 * d, dropout=0.0, batch_first=True, norm_first=True,
                                            activation="gelu")
         self.blocks = nn.TransformerEncoder(layer, cfg.n_layers, enable_nested_tensor=False)
-        self.out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, cfg.n_bits))
+        self.out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, output_width(cfg)))
 
     def forward(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor,
                 pad_mask: torch.Tensor | None = None) -> torch.Tensor:
-        """cond (B, d), a_k (B, tau, n_bits), k (B,) long, pad_mask (B, tau) True where padded -> (B, tau, n_bits)."""
+        """cond (B, d), a_k (B, tau, n_bits), k (B,) long, pad_mask (B, tau) True where padded -> (B, tau, out).
+
+        ``out`` is n_bits, or codebook_size logits for the "codes" parameterisation (see output_width).
+        """
         tau = a_k.shape[1]
         s = self.step(k)
         tokens = self.inp(a_k) + self.pos[:tau] + s[:, None]
@@ -44,10 +47,10 @@ class MLPDenoiser(nn.Module):
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
         d, h, width = cfg.d_model, cfg.hidden, cfg.max_tokens * cfg.n_bits
-        self.max_tokens, self.n_bits = cfg.max_tokens, cfg.n_bits
+        self.max_tokens, self.n_bits, self.out_width = cfg.max_tokens, cfg.n_bits, output_width(cfg)
         self.step = nn.Embedding(cfg.diffusion_steps, d)
         self.net = nn.Sequential(nn.Linear(width + 2 * d, h), nn.GELU(), nn.Linear(h, h), nn.GELU(),
-                                 nn.Linear(h, h), nn.GELU(), nn.Linear(h, width))
+                                 nn.Linear(h, h), nn.GELU(), nn.Linear(h, cfg.max_tokens * self.out_width))
 
     def forward(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor,
                 pad_mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -56,7 +59,12 @@ class MLPDenoiser(nn.Module):
         full = a_k.new_zeros(b, self.max_tokens, self.n_bits)
         full[:, :tau] = a_k
         out = self.net(torch.cat([full.flatten(1), cond, self.step(k)], 1))
-        return out.view(b, self.max_tokens, self.n_bits)[:, :tau]
+        return out.view(b, self.max_tokens, self.out_width)[:, :tau]
+
+
+def output_width(cfg: PolicyConfig) -> int:
+    """Per-token output: n_bits (epsilon or clean bits), or 2**n_bits code logits ("codes")."""
+    return 2 ** cfg.n_bits if cfg.prediction == "codes" else cfg.n_bits
 
 
 def build_denoiser(cfg: PolicyConfig) -> nn.Module:

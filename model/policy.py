@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+from model.bits import bit2int, int2bit
 from model.config import PolicyConfig
 from model.denoiser import build_denoiser
 from model.frames import agent_frame, to_frame
@@ -85,6 +87,8 @@ class ActionPolicy(nn.Module):
             nn.Linear(cfg.hidden, cfg.hidden), nn.GELU(), nn.Linear(cfg.hidden, cfg.d_model))
         self.denoiser = build_denoiser(cfg)
         self.schedule = DDPMSchedule(cfg.diffusion_steps)
+        # Bits of every code in {-1, 1}; derived, so not saved in the checkpoint.
+        self.register_buffer("code_bits", int2bit(torch.arange(2 ** cfg.n_bits), cfg.n_bits), persistent=False)
 
     def encode_history(self, feats: torch.Tensor) -> torch.Tensor:
         """History encoding ``(B, d_model)`` of features ``(B, obs_steps, F)``."""
@@ -93,11 +97,24 @@ class ActionPolicy(nn.Module):
 
     def denoise(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor,
                 pad_mask: torch.Tensor | None = None) -> torch.Tensor:
-        return self.denoiser(cond, a_k, k, pad_mask)
+        """The denoiser's prediction in bit space (B, tau, n_bits): noise for "epsilon", clean bits otherwise.
+
+        With "codes" the network gives per-token code logits and the clean bits are their expectation,
+        softmax(logits) @ bits(code): the posterior mean E[A_0 | A_k, S] has exactly that form.
+        """
+        out = self.denoiser(cond, a_k, k, pad_mask)
+        if self.cfg.prediction != "codes":
+            return out
+        return torch.softmax(out, -1) @ self.code_bits
+
+    @property
+    def output_kind(self) -> str:
+        """How the sampler reads ``denoise``: "epsilon" or "sample" (clean bits)."""
+        return "epsilon" if self.cfg.prediction == "epsilon" else "sample"
 
     def loss(self, feats: torch.Tensor, bits: torch.Tensor, token_mask: torch.Tensor,
              generator: torch.Generator | None = None) -> torch.Tensor:
-        """The DDPM loss of paper eq. (8) on valid tokens.
+        """The DDPM loss of paper eq. (8) on valid tokens (cross-entropy on the true code for "codes").
 
         feats (B, obs, F); bits (B, tau, n_bits) in {-1, 1}; token_mask (B, tau) True where the token is real.
         """
@@ -105,7 +122,12 @@ class ActionPolicy(nn.Module):
         k = torch.randint(0, self.cfg.diffusion_steps, (b,), generator=generator)
         noise = torch.randn(bits.shape, generator=generator)
         a_k = self.schedule.add_noise(bits, noise, k) * token_mask[..., None]
-        out = self.denoise(self.encode_history(feats), a_k, k, ~token_mask)
-        target = bits if self.cfg.prediction == "sample" else noise
-        err = ((out - target) ** 2).mean(-1) * token_mask
+        if self.cfg.prediction == "codes":
+            logits = self.denoiser(self.encode_history(feats), a_k, k, ~token_mask)
+            err = F.cross_entropy(logits.flatten(0, 1), bit2int(bits).flatten(), reduction="none")
+            err = err.view(token_mask.shape) * token_mask
+        else:
+            out = self.denoise(self.encode_history(feats), a_k, k, ~token_mask)
+            target = bits if self.cfg.prediction == "sample" else noise
+            err = ((out - target) ** 2).mean(-1) * token_mask
         return err.sum() / token_mask.sum().clamp(min=1)

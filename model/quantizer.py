@@ -45,6 +45,12 @@ class VectorQuantizer(nn.Module):
         return h + (z - h).detach(), idx, loss
 
     @torch.no_grad()
+    def permute(self, order: torch.Tensor) -> None:
+        """Relabel codes: new code i is old code ``order[i]``."""
+        for buf in (self.codebook, self.ema_count, self.ema_sum):
+            buf.copy_(buf[order])
+
+    @torch.no_grad()
     def _init_from(self, h: torch.Tensor) -> None:
         # A few Lloyd iterations on the first batch: the codebook starts where the data is.
         pick = torch.randint(0, h.shape[0], (self.size,), device=h.device)
@@ -86,3 +92,27 @@ def usage_stats(indices: torch.Tensor, size: int) -> dict[str, float]:
     p = counts / counts.sum().clamp(min=1)
     entropy = -(p[p > 0] * p[p > 0].log()).sum()
     return {"perplexity": float(entropy.exp()), "used_share": float((counts > 0).double().mean())}
+
+
+def split_order(points: torch.Tensor) -> torch.Tensor:
+    """An order of ``points (2**n, D)`` in which indices that share leading bits are near each other.
+
+    Recursive median split along each group's principal axis: the first bit says which side of the
+    first split a point is on, the next bit which side of its half's split, and so on. Analog-bit
+    diffusion benefits: its coarse (high) bits then carry coarse geometry, and a flipped low bit
+    lands on a similar code instead of an unrelated one. Returns ``order`` with order[new] = old.
+    """
+    n = points.shape[0]
+    if n & (n - 1):
+        raise ValueError("split_order needs a power-of-two number of points")
+
+    def split(idx: torch.Tensor) -> torch.Tensor:
+        if len(idx) == 1:
+            return idx
+        pts = points[idx] - points[idx].mean(0)
+        axis = torch.linalg.svd(pts, full_matrices=False).Vh[0] if len(idx) > 2 else pts[0]
+        order = idx[torch.argsort(pts @ axis, stable=True)]
+        half = len(idx) // 2
+        return torch.cat([split(order[:half]), split(order[half:])])
+
+    return split(torch.arange(n))

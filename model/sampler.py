@@ -49,7 +49,7 @@ def sample_bits(policy: ActionPolicy, cond: torch.Tensor, noise: SampleNoise, sc
     scale: (B,) guidance scale per row; guided_rows: indices of the rows the hook sees (its batch).
     ddim_steps: None for DDPM ancestral sampling over all K steps, else deterministic DDIM over that many.
     """
-    sched, pred = policy.schedule, policy.cfg.prediction
+    sched, pred = policy.schedule, policy.output_kind
     k_seq = list(range(sched.steps - 1, -1, -1))
     if ddim_steps is not None:
         k_seq = torch.linspace(sched.steps - 1, 0, ddim_steps).round().long().unique_consecutive().tolist()

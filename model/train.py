@@ -34,6 +34,7 @@ class TrainJob:
     stage: str = "all"  # "codec", "policy" (reuses the codec of ``out``) or "all"
     encode_beam: int = 16  # beam width of the closed-loop encoding used for policy targets
     val_stride: int = 1  # use every n-th validation window (speed)
+    synthetic_recordings: int = 4  # recordings of synthetic walkers when data_dir is None
     progress: bool = True
     extra_info: dict = field(default_factory=dict)
 
@@ -47,7 +48,7 @@ def job_windows(job: TrainJob) -> tuple[Windows, Windows, dict]:
     val_cfg = dataclasses.replace(job.data, future_steps=12, min_future_steps=12)
     if job.data_dir is None:
         seed = job.train.seed
-        train = make_windows(synthetic_recordings(seed), job.data)
+        train = make_windows(synthetic_recordings(seed, n_recordings=job.synthetic_recordings), job.data)
         val = make_windows(synthetic_recordings(seed + 1000, n_recordings=2), val_cfg)
         return train, val, {"source": "synthetic", "seed": seed}
     train = make_windows(load_split(job.data_dir, job.scene, "train"), job.data)

@@ -15,7 +15,7 @@ from model.codec_data import window_chunks
 from model.config import CodecConfig, TrainConfig
 from model.data.windows import Windows
 from model.metrics import ade_fde
-from model.quantizer import usage_stats
+from model.quantizer import split_order, usage_stats
 
 ENCODE_METHODS = ("open", "closed", "search", "beam")
 BEAM_WIDTH = 16  # partial sequences kept by beam encoding
@@ -102,6 +102,8 @@ def train_codec(
             best, best_state = rt, copy.deepcopy(codec.state_dict())
     codec.load_state_dict(best_state)
     codec.eval()
+    # Relabel the tokens so that bit prefixes mean geometry (see quantizer.split_order).
+    codec.bottom_vq.permute(split_order(codec.code_table().flatten(1).double()))
     metrics = {"val_roundtrip_ade": best.ade, "val_roundtrip_fde": best.fde, "val_used_share": best.used_share,
                "val_perplexity": best.perplexity, "encode_method": method, "epochs": history}
     return codec, metrics

@@ -41,7 +41,7 @@ def test_decode_soft_matches_exact_decode_on_one_hot_codes(tiny_forecaster):
     tokens = rng.integers(0, fc.codec.cfg.codebook_size, (5, 3))
     exact = decode_tokens(hist, tokens, fc.table, fc.geo)
     rel = torch.as_tensor(fc.table[tokens], dtype=torch.float64)
-    soft = decode_soft(hist, rel, fc.geo).numpy()
+    soft = decode_soft(start_frame(hist, fc.geo), rel, fc.geo).numpy()
     moving = np.linalg.norm(np.diff(exact, axis=1), axis=-1).min(1) > 5 * fc.geo.min_step
     np.testing.assert_allclose(soft[moving], exact[moving], atol=1e-3)
 

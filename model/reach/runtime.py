@@ -1,0 +1,74 @@
+"""Reachable sets at serving time: feasibility of forecasts and the guidance hook of the sampler.
+
+Glue between the Forecaster (variable-length histories, tokens, the codec) and ``model.reach``
+(fixed-shape tensors). Histories are left-padded to a common length and their real lengths passed
+on, so padding never counts as motion.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from model.bits import code_log_probs
+from model.chunking import decode_soft, start_frames
+from model.config import ReachConfig
+from model.reach.field import ReachField
+from model.reach.guidance import feasibility_hard, make_guidance, select_sets
+
+SPEED_MARGIN = 0.3  # m/s added to the fastest observed history step when choosing a v_max set
+BIT_TEMPERATURE = 0.5  # soft relaxation of bits -> code probabilities during guidance
+
+
+def pad_histories(histories: list[np.ndarray], keep: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The last ``keep`` points of each history, left-padded with its first point: (B, keep, 2), lengths (B,)."""
+    out = np.empty((len(histories), keep, 2))
+    lengths = np.empty(len(histories), np.int64)
+    for i, h in enumerate(histories):
+        tail = h[-keep:]
+        out[i, keep - len(tail):] = tail
+        out[i, :keep - len(tail)] = tail[0]
+        lengths[i] = len(tail)
+    return torch.as_tensor(out, dtype=torch.float32), torch.as_tensor(lengths)
+
+
+class ReachRuntime:
+    def __init__(self, field: ReachField, cfg: ReachConfig, chunk_steps: int, history_keep: int = 8):
+        self.field, self.cfg, self.chunk_steps = field, cfg, chunk_steps
+        self.history_keep = max(history_keep, chunk_steps + 1)  # a transition needs C states + 1 point
+
+    @classmethod
+    def from_tensors(cls, cfg: ReachConfig, tensors: dict[str, torch.Tensor], dt: float,
+                     chunk_steps: int) -> ReachRuntime:
+        field = ReachField(tensors)
+        if abs(field.dt - dt) > 1e-6:
+            raise ValueError(f"reachable sets were built for dt={field.dt}, the model uses dt={dt}")
+        return cls(field, cfg, chunk_steps)
+
+    def describe(self) -> list[dict[str, float]]:
+        return self.field.describe()
+
+    def _history(self, histories: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        hist, lengths = pad_histories(histories, self.history_keep)
+        return hist, lengths, select_sets(self.field, hist, SPEED_MARGIN, lengths)
+
+    def feasibility(self, histories: list[np.ndarray], futures: np.ndarray) -> np.ndarray:
+        """Hard feasibility (B,) in [0, 1] of world futures (B, H, 2) after each history."""
+        hist, lengths, sets = self._history(histories)
+        fut = torch.as_tensor(futures, dtype=torch.float32)
+        return feasibility_hard(self.field, hist, fut, sets, self.chunk_steps, lengths).double().numpy()
+
+    def guidance_hook(self, forecaster, histories: list[np.ndarray]):
+        """grad_log_p(A (B_g, tau, n_bits), k) -> (B_g, tau, n_bits) for these histories (unscaled)."""
+        hist, lengths, sets = self._history(histories)
+        frame = start_frames(histories, forecaster.geo)
+        codec = forecaster.codec
+        codebook = codec.code_vectors().detach()
+
+        def decode_bits(bits: torch.Tensor) -> torch.Tensor:
+            # bits -> code probabilities -> expected code vector -> decoder -> chained world points
+            probs = code_log_probs(bits, BIT_TEMPERATURE).exp()
+            rel = codec.decode_vectors(probs @ codebook)
+            return decode_soft(frame, rel, forecaster.geo)
+
+        return make_guidance(self.field, decode_bits, hist, sets, 1.0, self.chunk_steps, self.cfg.softness, lengths)

@@ -1,0 +1,34 @@
+"""``reachcast brs``: compute the backward reachable sets and add them to a checkpoint bundle."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+def add_brs_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("brs", help="compute the backward reachable sets into a checkpoint bundle")
+    p.add_argument("--checkpoint", required=True, help="checkpoint directory to extend (rewritten atomically)")
+    p.add_argument("--v-max", type=float, nargs="+", help="maximum speeds, m/s (default: ReachConfig's)")
+    p.add_argument("--default-guidance-scale", type=float, default=None,
+                   help="guidance scale the service uses when a request gives none")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_brs)
+
+
+def run_brs(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from model.bundle import add_reach, load_model
+    from model.config import ReachConfig
+    from model.reach.solver import build_cache
+
+    loaded = load_model(args.checkpoint)
+    cfg = ReachConfig()
+    if args.v_max:
+        cfg = dataclasses.replace(cfg, v_max=tuple(sorted(args.v_max)))
+    t0 = time.time()
+    cache = build_cache(cfg, loaded.data_cfg.dt, loaded.codec.cfg.chunk_steps, progress=not args.quiet)
+    path = add_reach(args.checkpoint, cfg, cache, args.default_guidance_scale)
+    print(f"reachable sets for v_max={list(cfg.v_max)} built in {time.time() - t0:.0f} s, written to {path}")
+    return 0
