@@ -50,6 +50,9 @@ SERVICE_NAME = "reachcast.v1.Reachcast"
 GRACE_S = 30.0  # on shutdown, calls in flight get this long to finish (as HTTP's graceful shutdown)
 STATUS_DETAILS_KEY = "grpc-status-details-bin"  # where gRPC carries a serialised google.rpc.Status
 ERROR_DOMAIN = "reachcast.dev"
+# The status details travel base64-encoded in one trailing header, and gRPC clients refuse metadata over 8 KiB
+# by default: the field violations get at most this many bytes (about 50 typical ones, the HTTP cap too).
+DETAILS_BUDGET = 4000
 Metadata = tuple[tuple[str, str | bytes], ...]
 
 
@@ -77,6 +80,18 @@ def _message(exc: ProblemError) -> str:
     return f"{field_path(first['loc'])}: {first['msg']}{more}"
 
 
+def _violations(errors: list[dict[str, Any]]) -> list[Any]:
+    """FieldViolations for the errors, as many as fit ``DETAILS_BUDGET`` bytes (always the first one)."""
+    out, size = [], 0
+    for e in errors:
+        v = error_details_pb2.BadRequest.FieldViolation(field=field_path(e["loc"]), description=e["msg"])
+        size += v.ByteSize() + 3  # + the field's tag and length
+        if out and size > DETAILS_BUDGET:
+            break
+        out.append(v)
+    return out
+
+
 def status_of(exc: ProblemError) -> tuple[grpc.StatusCode, str, Metadata]:
     """The gRPC code, message and trailing metadata (rich status details included) of a problem."""
     code, message = _code(exc), _message(exc)
@@ -86,9 +101,7 @@ def status_of(exc: ProblemError) -> tuple[grpc.StatusCode, str, Metadata]:
         metadata={"http_status": str(exc.status), "type": TYPE_BASE + kind})]
     metadata: list[tuple[str, str | bytes]] = []
     if exc.errors:
-        violations = [error_details_pb2.BadRequest.FieldViolation(field=field_path(e["loc"]), description=e["msg"])
-                      for e in exc.errors]
-        details.append(error_details_pb2.BadRequest(field_violations=violations))
+        details.append(error_details_pb2.BadRequest(field_violations=_violations(exc.errors)))
         metadata.append(("reachcast-field", field_path(exc.errors[0]["loc"])))
     retry = exc.headers.get("Retry-After")
     if retry is not None:

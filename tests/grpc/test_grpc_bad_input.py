@@ -135,3 +135,12 @@ def test_message_over_max_body_bytes_is_refused(grpc_client):
         grpc_client.forecast(big, num_samples=1)
     assert caught.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED and caught.value.status == 413
     assert not caught.value.retryable
+
+
+def test_many_mistakes_fit_in_the_status_details(dual, grpc_client, info):
+    # 60 tokens out of range: HTTP reports the first 50; gRPC as many as its details budget holds.
+    args = [[hist()], [[info["codebook_size"]] * 60]]
+    http_errors = over_http(dual.url, "decode", args, {})
+    grpc_errors = over_grpc(grpc_client, "decode", args, {})
+    assert len(http_errors) == 50 and 30 <= len(grpc_errors) <= 50
+    assert grpc_errors == http_errors[: len(grpc_errors)]
