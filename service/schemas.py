@@ -13,6 +13,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, 
 
 COORD_LIMIT = 1e6  # meters; API.md rejects coordinates whose absolute value is above this
 TIME_LIMIT = 1e10  # seconds; covers Unix times and keeps time spans finite
+GUIDANCE_LIMIT = 1e3  # far above useful scales; above ~3.4e38 the model's float32 tensors overflowed (a 500)
 MAX_UNKNOWN_KEYS = 50  # unknown keys named per object; the rest are dropped before validation
 
 
@@ -69,7 +70,8 @@ class ForecastRequest(_Request):
     num_tokens: Annotated[JsonInt | None, Field(
         ge=1, description="1 .. max_tokens; null: default_tokens")] = None
     guidance_scale: Annotated[StrictFloat | None, Field(
-        ge=0, allow_inf_nan=False, description="0 turns guidance off; null: default_guidance_scale")] = None
+        ge=0, le=GUIDANCE_LIMIT, allow_inf_nan=False,
+        description="0 turns guidance off; null: default_guidance_scale")] = None
     seed: Annotated[JsonInt | None, Field(
         description="same seed, same response (any integer, taken modulo 2**63); null: a random seed")] = None
     return_tokens: StrictBool = True

@@ -102,6 +102,7 @@ def test_reader_on_arbitrary_bytes(blob):
         _check(path)
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
 @pytest.mark.xfail(strict=True, reason="reader.rows_to_recording: a frame span beyond int64 steps gives "
                    "start_step -2**63 (numpy overflow warning) instead of a DataFormatError")
 def test_frame_span_that_overflows_the_step_grid(tmp_path):

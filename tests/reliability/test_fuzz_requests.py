@@ -72,7 +72,7 @@ def near_valid_bodies(draw) -> dict:
     body: dict = {"agents": [{"id": str(i), "history": t} for i, t in enumerate(tracks)],
                   "num_samples": draw(st.integers(1, 4)), "num_tokens": draw(st.one_of(st.none(), st.integers(1, 6))),
                   "seed": draw(st.one_of(st.none(), st.integers(-2**63, 2**64))),
-                  "guidance_scale": draw(st.one_of(st.none(), st.floats(0, 5)))}
+                  "guidance_scale": draw(st.one_of(st.none(), st.floats(0, 5), st.floats(0, 1e308)))}
     if draw(st.booleans()):
         times = sorted(draw(st.lists(st.floats(0, 1e4), min_size=steps, max_size=steps, unique=True)))
         body["agents"][0]["timestamps"] = times

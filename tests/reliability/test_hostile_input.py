@@ -65,6 +65,7 @@ CASES = {
     "1e308 coordinate": (lambda: _agent(history=[[1e308, 0.0], [0.0, 0.0]]), {422}),
     "1e308 num_samples": (lambda: json.dumps(_body(num_samples=1e308)), {422}),
     "-1e308 guidance_scale": (lambda: json.dumps(_body(guidance_scale=-1e308)), {422}),
+    "1e308 guidance_scale": (lambda: json.dumps(_body(guidance_scale=1e308)), {422}),  # was a 500 (float32)
     "5000-digit integer": (lambda: _replace(json.dumps(_body()), '"seed": 0', '"seed": ' + "9" * 5000),
                            {400, 422}),
     "string coordinates": (lambda: _agent(history=[["1.0", "2.0"], ["3", "4"]]), {422}),
