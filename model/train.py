@@ -104,12 +104,12 @@ def _summary(metrics: dict) -> dict:
 
 
 def build_tiny_checkpoint(out: str | Path, seed: int = 0, denoiser: str = "transformer") -> Path:
-    """A tiny, fast model on synthetic walkers, for tests and smoke runs (about 10-20 s on 2 cores)."""
+    """A tiny, fast model on synthetic walkers, for tests and smoke runs (about half a minute on 2 cores)."""
     job = TrainJob(
         out=Path(out), data_dir=None,
         codec=CodecConfig(codebook_size=64, code_dim=32, top_codebook_size=16, hidden=64),
         policy=PolicyConfig(denoiser=denoiser, d_model=32, hidden=64, n_heads=2, n_bits=6),
-        train=TrainConfig(seed=seed, codec_epochs=25, policy_epochs=40, batch_size=64, codec_lr=3e-3,
-                          policy_lr=3e-3),
-        encode_beam=1, progress=False)
+        train=TrainConfig(seed=seed, codec_epochs=25, policy_epochs=20, batch_size=64, codec_lr=3e-3,
+                          policy_lr=3e-3, max_batches_per_epoch=60),
+        encode_beam=1, progress=False, synthetic_recordings=12)
     return run_training(job)

@@ -20,3 +20,19 @@ def tiny_forecaster(tiny_checkpoint):
     from model.forecaster import Forecaster
 
     return Forecaster.load(tiny_checkpoint)
+
+
+@pytest.fixture(scope="session")
+def tiny_reach_checkpoint(tiny_checkpoint, tmp_path_factory):
+    """The tiny checkpoint plus small reachable sets (two v_max sets, coarse grids: a few seconds)."""
+    import shutil
+
+    from model.bundle import add_reach
+    from model.config import ReachConfig
+    from model.reach.solver import build_cache
+
+    path = tmp_path_factory.mktemp("ckpt_reach") / "tiny_reach"
+    shutil.copytree(tiny_checkpoint, path)
+    cfg = ReachConfig(v_max=(1.0, 2.0), nx=21, nv=7, ntheta=12, n_v0=3)
+    add_reach(path, cfg, build_cache(cfg, 0.4, 4, progress=False), default_guidance_scale=1.0)
+    return path

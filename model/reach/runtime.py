@@ -16,7 +16,6 @@ from model.config import ReachConfig
 from model.reach.field import ReachField
 from model.reach.guidance import feasibility_hard, make_guidance, select_sets
 
-SPEED_MARGIN = 0.3  # m/s added to the fastest observed history step when choosing a v_max set
 BIT_TEMPERATURE = 0.5  # soft relaxation of bits -> code probabilities during guidance
 
 
@@ -50,7 +49,7 @@ class ReachRuntime:
 
     def _history(self, histories: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         hist, lengths = pad_histories(histories, self.history_keep)
-        return hist, lengths, select_sets(self.field, hist, SPEED_MARGIN, lengths)
+        return hist, lengths, select_sets(self.field, hist, self.cfg.speed_margin, lengths)
 
     def feasibility(self, histories: list[np.ndarray], futures: np.ndarray) -> np.ndarray:
         """Hard feasibility (B,) in [0, 1] of world futures (B, H, 2) after each history."""

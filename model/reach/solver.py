@@ -3,28 +3,32 @@
 The dynamics are invariant under translation and rotation, so one set per (v_max, target speed v0)
 covers every target: the target sits at the origin with heading 0 and speed v0.
 
-Value function. ``V_k(s) <= 0`` means: from state s = (x, y, v, theta), some admissible control
-reaches the target set exactly ``k*dt`` later (per-slice mode, ``cfg.tube = False``) or within
-``<= k*dt`` (tube mode). The target set is
+1. Value function. ``V_k(s) <= 0`` means: from state s = (x, y, v, theta), some admissible control
+   reaches the target set exactly ``k*dt`` later (per slice, ``cfg.tube = False``, the default) or
+   within ``<= k*dt`` (tube). The target set is
 
-    |(x, y)| <= r,   |v - v0| <= tol_v,   |theta| <= tol_theta(v0) = min(pi, max(tol_min, velocity_tol / v0))
+       |(x, y)| <= r   and   (e_along / tol_along)^2 + (e_across / tol_across(v0))^2 <= 1
 
-so a (nearly) stationary target constrains no heading: the heading of a still walker is noise.
-``l(s)`` is the max of the three margins, each rescaled to meters (one tolerance outside = r meters),
-so V reads roughly as meters outside the set; ``softness`` is in the same unit.
-
-Scheme. Semi-Lagrangian value iteration: ``V_{j+1}(s) = min_u V_j(Phi_u(s, h))`` over the 9 extreme
-controls, ``h = dt / substeps``, ``Phi`` the forward flow, V_j read with cubic splines
-(``scipy.ndimage.map_coordinates(order=3)``, theta periodic). The first step reads ``l`` exactly.
-The tube takes ``min(l, .)`` at every step.
-
-Grids. Slice k (k = 1..chunk_steps) has its own (x, y) half width
-``E_k = (v_max*k*dt + r)*(1 + extent_margin)``, since nothing farther than ``v_max*k*dt + r`` can reach
-the target: each slice gets the same relative resolution, the short slices a finer one. Only y >= 0
-is stored (mirror symmetry ``V(x, -y, v, -theta) = V(x, y, v, theta)``). With the defaults
-(nx = 33, nv = 9, ntheta = 20, 3 v_max sets x 5 v0 bins x 4 slices) that is 33 x 17 x 9 x 20 values
-per slice, 10.9 MB as float16; tolerances are raised to at least ``min_tol_cells`` cells.
-Build time for the defaults: see ``scripts/results/reachability.md`` (measured there, 1 core).
+   with e the velocity error as a vector, split along / across the target's heading, and
+   ``tol_across(v0) = max(velocity_tol, v0 * heading_tol)``. Backward-difference noise is isotropic
+   in velocity, so a slow target leaves the heading free and a fast one pins it to +-heading_tol.
+   ``l(s) = max(|p| - r, r * (ellipse radius - 1))`` reads as meters outside; so does V, and
+   ``ReachConfig.softness`` is in that unit.
+2. Scheme. Semi-Lagrangian value iteration ``V_{j+1}(s) = min_u V_j(Phi_u(s, h))`` over the 9 extreme
+   controls, ``h = dt / substeps``, ``Phi`` the forward flow (speed saturated to [0, v_max]), V_j read
+   with cubic splines (``scipy.ndimage.map_coordinates(order=3)``, theta periodic). The first step
+   reads ``l`` exactly; the tube takes ``min(l, .)`` each step. After each step V is raised to the
+   true lower bound ``|p| - v_max*t - r``, which removes the cubic undershoot at the set's far tip.
+3. Grids. Slice k (k = 1..chunk_steps) has its own (x, y) half width
+   ``E_k = (v_max*k*dt + r)*(1 + extent_margin)``: nothing farther can reach the target, so every slice
+   gets the same relative resolution. Only y >= 0 is stored (mirror ``V(x, -y, v, -theta) = V(x, y, v,
+   theta)``). Tolerances are raised to at least ``min_tol_cells`` grid cells.
+4. Defaults (dt = 0.4 s, 4 slices): 3 v_max sets (1, 2, 3 m/s) x 5 v0 bins x 4 slices of
+   31 x 16 x 9 x 20 (x, y >= 0, v, theta) nodes = 5.36 M values, 10.7 MB as float16. Cells: 0.056 m
+   (v_max 1, k = 1) to 0.41 m (v_max 3, k = 4) in position, v_max/8 in speed, 18 deg in heading.
+   Tolerances: r = 0.3 m; along 0.3 / 0.5 / 0.75 m/s (v_max 1 / 2 / 3); across >= 0.3 m/s and
+   >= v0 * 0.63 rad (36 deg, two heading cells). Build: about 3 minutes on one core; the measured
+   time, size and float16 sign flips are in ``scripts/results/reachability.md``.
 """
 
 from __future__ import annotations

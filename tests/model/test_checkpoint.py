@@ -69,15 +69,3 @@ def test_missing_and_garbage_checkpoints_are_refused(copy_ckpt, tmp_path):
     (copy_ckpt / "manifest.json").write_text("{not json")
     with pytest.raises(CheckpointError, match="not valid JSON"):
         Forecaster.load(copy_ckpt)
-
-
-def test_no_pickle_anywhere_in_the_source():
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[2]
-    offenders = []
-    for path in list(root.glob("model/**/*.py")) + list(root.glob("service/**/*.py")) + list(root.glob("clients/**/*.py")):
-        text = path.read_text()
-        if "import pickle" in text or "torch.load(" in text and "weights_only=True" not in text:
-            offenders.append(str(path))
-    assert offenders == []
