@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from model.bundle import load_model
 from model.config import CodecConfig, DataConfig, TrainConfig
 from model.data.splits import SCENES, load_split
 from model.data.windows import make_windows
@@ -38,8 +39,12 @@ def fold(data_dir: str, scene: str, hierarchical: bool, args) -> dict:
     val = val.select(slice(0, len(val), 2))
     tc = TrainConfig(seed=args.seed, codec_epochs=args.epochs, max_batches_per_epoch=args.max_batches)
     t0 = time.time()
-    codec, metrics = train_codec(cc, train, val, geo, tc, progress=not args.quiet)
-    seconds = time.time() - t0
+    if hierarchical and args.folds:  # reuse the fold checkpoint's codec (trained by train_folds.sh)
+        loaded = load_model(Path(args.folds) / scene)
+        codec, seconds = loaded.codec, loaded.manifest["metrics"]["train_seconds"]["codec"]
+    else:
+        codec, _ = train_codec(cc, train, val, geo, tc, progress=not args.quiet)
+        seconds = time.time() - t0
     row = {"scene": scene, "codec": "HAQ" if hierarchical else "plain VQ", "train_seconds": round(seconds, 1)}
     for steps in (12, 24):
         test = make_windows(load_split(data_dir, scene, "test"),
@@ -84,6 +89,7 @@ def main() -> None:
     parser.add_argument("--max-batches", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenes", nargs="+", default=list(SCENES))
+    parser.add_argument("--folds", help="reuse the HAQ codecs of these fold checkpoints (train_folds.sh)")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -93,7 +99,8 @@ def main() -> None:
     (RESULTS / "codec.json").write_text(json.dumps(rows, indent=2) + "\n")
     when = datetime.date.today().isoformat()
     cmd = "python scripts/benchmark_codec.py --data-dir ../shared/data/eth_ucy " + \
-        f"--epochs {args.epochs} --max-batches {args.max_batches} --seed {args.seed}"
+        f"--epochs {args.epochs} --max-batches {args.max_batches} --seed {args.seed}" + \
+        (f" --folds {args.folds}" if args.folds else "")
     text = ["# Codec round trip (ETH/UCY, leave-one-scene-out)\n",
             f"Command: `{cmd}`  \nMachine: {platform.machine()} CPU sandbox, 2 cores, torch threads 1  \n"
             f"Date: {when}\n",
