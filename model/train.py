@@ -63,6 +63,7 @@ def run_training(job: TrainJob) -> Path:
     """Train what ``job.stage`` asks for and write the bundle to ``job.out``; returns its path."""
     torch.manual_seed(job.train.seed)
     t0 = time.time()
+    t_codec_prev = None
     train, val, provenance = job_windows(job)
     dc = job.data
     cc = dataclasses.replace(job.codec, context_dim=dc.context_dim)
@@ -70,12 +71,14 @@ def run_training(job: TrainJob) -> Path:
                              max_tokens=dc.future_steps // cc.chunk_steps)
     geo = geometry(dc, cc)
     if job.stage == "policy":
-        codec: HAQCodec = load_model(job.out).codec
-        codec_metrics = load_model(job.out).manifest.get("metrics", {}).get("codec", {})
+        previous = load_model(job.out)
+        codec: HAQCodec = previous.codec
+        codec_metrics = previous.manifest.get("metrics", {}).get("codec", {})
+        t_codec_prev = previous.manifest.get("metrics", {}).get("train_seconds", {}).get("codec")
     else:
         codec, codec_metrics = train_codec(cc, train, val, geo, job.train, progress=job.progress)
         codec_metrics.update(_roundtrips(codec, val, geo, job.encode_beam))
-    t_codec = time.time() - t0
+    t_codec = time.time() - t0 if job.stage != "policy" or t_codec_prev is None else t_codec_prev
     policy, policy_metrics = None, {}
     if job.stage in ("policy", "all"):
         table = codec.code_table().double().numpy()
@@ -87,7 +90,8 @@ def run_training(job: TrainJob) -> Path:
         "provenance": provenance, "train_config": to_dict(job.train), "encode_beam": job.encode_beam,
         "context_source": "neighbors", "default_tokens": 3,
         "metrics": {"codec": _summary(codec_metrics), "policy": _summary(policy_metrics),
-                    "train_seconds": {"codec": round(t_codec, 1), "total": round(time.time() - t0, 1)}},
+                    "train_seconds": {"codec": round(t_codec, 1), "policy": round(time.time() - t0 - t_codec, 1)
+                                      if job.stage != "policy" else round(time.time() - t0, 1)}},
         **{k: v for k, v in job.extra_info.items() if k != "version"},
     }
     return save_model(job.out, dc, codec, policy, info)

@@ -40,6 +40,13 @@ class Recording:
 
 def parse_rows(path: Path) -> np.ndarray:
     """Parse a file into rows ``(N, 4)`` of frame, ped, x, y; raise DataFormatError on any defect."""
+    try:
+        return _parse_text(path)
+    except UnicodeDecodeError as err:
+        raise DataFormatError(f"{path}: not UTF-8 text ({err.reason} at byte {err.start})") from None
+
+
+def _parse_text(path: Path) -> np.ndarray:
     rows: list[tuple[float, float, float, float]] = []
     last_frame = -np.inf
     with open(path, encoding="utf-8") as handle:
@@ -83,7 +90,10 @@ def _split_runs(steps: np.ndarray, positions: np.ndarray, ped: float) -> list[Tr
 def rows_to_recording(rows: np.ndarray, name: str) -> Recording:
     """Group rows ``(N, 4)`` into per-pedestrian tracks of consecutive steps."""
     step = _frame_step(rows[:, 0])
-    steps_all = np.rint((rows[:, 0] - rows[:, 0].min()) / step).astype(np.int64)
+    steps_float = np.rint((rows[:, 0] - rows[:, 0].min()) / step)
+    if not np.isfinite(steps_float).all() or steps_float.max() > 2 ** 40:
+        raise DataFormatError(f"{name}: frame numbers span more than 2**40 steps of {step:g} (not a recording)")
+    steps_all = steps_float.astype(np.int64)
     tracks: list[Track] = []
     for ped in np.unique(rows[:, 1]):
         sel = rows[:, 1] == ped

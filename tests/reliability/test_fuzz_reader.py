@@ -2,9 +2,8 @@
 DataFormatError (never another exception). Bounded for CI: a few hundred small files, no deadline;
 ``REACHCAST_FUZZ_EXAMPLES=3000`` runs a longer, randomised search by hand.
 
-Two defects of model/data/reader.py (owned by the model work, not fixed here) are pinned by strict xfails,
-so that the fix turns them into failures to remove: bytes that are not UTF-8 raise UnicodeDecodeError,
-and frame numbers whose span overflows int64 steps give garbage start steps instead of an error.
+Two defects found here are fixed in model/data/reader.py and guarded below: bytes that are not UTF-8, and
+frame numbers whose span overflows the step grid, both now raise DataFormatError.
 """
 
 from __future__ import annotations
@@ -65,12 +64,12 @@ def plausible_files(draw) -> str:
 def _check(path: Path) -> None:
     try:
         rows = parse_rows(path)
+        recording = read_recording(path)
     except DataFormatError as err:
         assert path.name in str(err)  # the message names the file (and, for a bad line, the line)
         return
     assert rows.ndim == 2 and rows.shape[1] == 4 and np.isfinite(rows).all()
     assert np.all(np.diff(rows[:, 0]) >= 0)
-    recording = read_recording(path)
     assert isinstance(recording, Recording) and math.isfinite(recording.frame_step)
     assert sum(len(t.positions) for t in recording.tracks) <= len(rows)
     for track in recording.tracks:
@@ -91,8 +90,6 @@ def test_reader_parses_or_raises_data_format_error(text):
         _check(_write(text, tmp))
 
 
-@pytest.mark.xfail(raises=UnicodeDecodeError, strict=True,
-                   reason="reader.parse_rows lets UnicodeDecodeError escape instead of a DataFormatError")
 @CI
 @given(blob=st.binary(max_size=200))
 def test_reader_on_arbitrary_bytes(blob):
@@ -103,8 +100,6 @@ def test_reader_on_arbitrary_bytes(blob):
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning", "ignore:invalid value:RuntimeWarning")
-@pytest.mark.xfail(strict=True, reason="reader.rows_to_recording: a frame span beyond int64 steps gives "
-                   "start_step -2**63 (numpy overflow warning) instead of a DataFormatError")
 def test_frame_span_that_overflows_the_step_grid(tmp_path):
     path = tmp_path / "recording.txt"
     path.write_text("0 1 0 0\n1e-300 1 0 0\n1e308 1 0 0\n1e308 2 0 0\n")  # frame step 1e-300, span 1e308
