@@ -25,7 +25,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from model.config import ReachConfig  # noqa: E402
 from model.reach.field import ReachField  # noqa: E402
 from model.reach.guidance import select_sets, transition_values  # noqa: E402
-from model.reach.solver import assemble_cache, build_cache, load_cache, save_cache, solve_set  # noqa: E402
+from model.reach.solver import (  # noqa: E402
+    assemble_cache,
+    build_cache,
+    load_cache,
+    save_cache,
+    solve_set,
+    to_float16,
+)
 
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 DT = 0.4
@@ -53,10 +60,16 @@ def scene_windows(data_dir: Path, scene: str, length: int) -> np.ndarray:
     return np.stack(wins) if wins else np.zeros((0, length, 2))
 
 
+def solver_key(cfg: ReachConfig) -> str:
+    """A digest of the fields the solver reads (not speed_margin or softness, which act at lookup)."""
+    fields = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("speed_margin", "softness")}
+    return hashlib.sha1(repr(sorted(fields.items())).encode()).hexdigest()[:10]
+
+
 def get_field(cfg: ReachConfig, cache_dir: Path) -> tuple[ReachField, float]:
     """Build (or load) the cache of cfg; returns the field and the build seconds (0 when loaded)."""
     tag = f"a{cfg.a_max}_w{cfg.omega_max}_{'tube' if cfg.tube else 'slice'}_v" + "-".join(map(str, cfg.v_max))
-    path = cache_dir / f"brs_{tag}_{hashlib.sha1(repr(cfg).encode()).hexdigest()[:10]}.safetensors"
+    path = cache_dir / f"brs_{tag}_{solver_key(cfg)}.safetensors"
     if path.exists():
         return ReachField(load_cache(str(path))), 0.0
     t0 = time.time()
@@ -128,12 +141,14 @@ def build_default(path: Path, windows: dict[str, np.ndarray], args: argparse.Nam
     t0 = time.time()
     solved = [solve_set(cfg, v, DT, CHUNK) for v in cfg.v_max]
     seconds = time.time() - t0
-    flips = sum(int(((v <= 0) != (v.astype(np.float16) <= 0)).sum()) for v, _ in solved)
+    raw = sum(int(((v <= 0) != (v.astype(np.float16) <= 0)).sum()) for v, _ in solved)
+    flips = sum(int(((v <= 0) != (to_float16(v) <= 0)).sum()) for v, _ in solved)
     nodes = sum(v.size for v, _ in solved)
     smallest = min(float(np.abs(v).min()) for v, _ in solved)
     save_cache(str(path), assemble_cache(cfg, DT, solved))
     print(f"default cache {path}: {path.stat().st_size / 1e6:.2f} MB, built in {seconds:.0f} s; "
-          f"float16 sign flips: {flips} of {nodes} nodes (smallest |V| {smallest:.1e})")
+          f"float16 sign flips: {raw} of {nodes} nodes with a plain cast (smallest |V| {smallest:.1e}), "
+          f"{flips} as stored (to_float16)")
     field = ReachField(load_cache(str(path)))
     print(f"| {cfg.a_max} | {cfg.omega_max} | {'tube' if cfg.tube else 'slice'} | {cfg.v_max} | "
           f"{cfg.speed_margin} | {table_cells(field, windows, args, cfg.speed_margin)} |")

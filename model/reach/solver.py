@@ -44,6 +44,7 @@ from model.reach.dynamics import DubinsLimits, extreme_controls, step
 
 _PAD = 3  # periodic padding of the heading axis; a cubic stencil needs 2 cells either side
 _FLOW_SUBSTEPS = 2  # midpoint steps inside one solver step h
+_F16_SNAP = 1e-4  # meters; |V| below this is stored as +-_F16_SNAP so float16 keeps its sign
 
 
 @dataclass(frozen=True)
@@ -184,6 +185,19 @@ def _min_over_controls(coeffs: np.ndarray, coords: np.ndarray) -> np.ndarray:
     return out
 
 
+def to_float16(values: np.ndarray) -> np.ndarray:
+    """float16 copy that keeps every node on its side of the boundary (V <= 0 is inside).
+
+    A plain cast sends |V| below ~3e-8 to 0, and a tiny positive V would turn inside (measured on
+    the default cache: 4 of 5.4 M nodes). Values within 1e-4 m of 0 are snapped to -1e-4 (inside)
+    or +1e-4 (outside), a shift far below any grid cell.
+    """
+    v = np.asarray(values, dtype=np.float32)
+    near = np.abs(v) < _F16_SNAP
+    v = np.where(near, np.where(v <= 0, -_F16_SNAP, _F16_SNAP), v)
+    return v.astype(np.float16)
+
+
 def build_cache(cfg: ReachConfig, dt: float, chunk_steps: int,
                 progress: bool = True) -> dict[str, np.ndarray]:
     """Solve every v_max set; the dict that ``save_cache`` writes and ``ReachField`` reads.
@@ -208,7 +222,7 @@ def assemble_cache(cfg: ReachConfig, dt: float,
     tols = [tolerances(cfg, v) for v in sets]
     f32 = np.float32
     return {
-        "values": np.stack([v for v, _ in solved]).astype(np.float16),
+        "values": to_float16(np.stack([v for v, _ in solved])),
         "v_max": np.array(sets, f32),
         "extent": np.stack([e for _, e in solved]).astype(f32),
         "radius": np.array([t.radius for t in tols], f32),
@@ -227,7 +241,8 @@ def save_cache(path: str, cache: dict[str, np.ndarray]) -> None:
     from safetensors.numpy import save_file
 
     out = {k: np.ascontiguousarray(v) for k, v in cache.items()}
-    out["values"] = out["values"].astype(np.float16)
+    if out["values"].dtype != np.float16:
+        out["values"] = to_float16(out["values"])
     save_file(out, str(path), metadata={"format": "reachcast-brs-v1"})
 
 

@@ -10,7 +10,7 @@ import torch
 
 from model.reach.dynamics import DubinsLimits, step
 from model.reach.field import ReachField
-from model.reach.solver import build_cache, grid_axes, load_cache, save_cache
+from model.reach.solver import build_cache, grid_axes, load_cache, save_cache, to_float16
 from tests.reach.conftest import CHUNK, DT
 
 
@@ -91,13 +91,18 @@ def test_nothing_beyond_top_speed_reach_is_inside(small_cfg, small_cache):
             assert (_query(field, local, v0, k, i, rng) > 0).all()
 
 
-def test_float16_storage_flips_no_sign(small_solved):
+def test_float16_storage_flips_no_sign(small_solved, small_cache):
     v32 = np.stack([v for v, _ in small_solved])
-    v16 = v32.astype(np.float16).astype(np.float32)
-    flips = int(((v32 <= 0) != (v16 <= 0)).sum())
-    assert flips == 0, f"{flips} of {v32.size} nodes change side in float16"
-    assert np.abs(v32).min() > 0  # measured: no node sits on the boundary, so nothing can flip
     assert (v32 <= 0).any() and (v32 > 0).any()
+    stored = small_cache["values"]
+    assert stored.dtype == np.float16
+    flips = int(((v32 <= 0) != (stored <= 0)).sum())
+    assert flips == 0, f"{flips} of {v32.size} nodes change side in float16"
+    assert np.abs(stored.astype(np.float32) - v32).max() < 2e-3 * max(1.0, np.abs(v32).max())
+    # values a plain cast would send to 0 keep their side
+    tiny = np.array([1e-9, 2e-8, -1e-9, 0.0, -0.0, 5e-5, -5e-5], dtype=np.float32)
+    assert ((to_float16(tiny) <= 0) == (tiny <= 0)).all()
+    assert (tiny.astype(np.float16)[:2] <= 0).all()  # what the snap protects against
 
 
 def test_cache_round_trip(tmp_path, small_cache):
