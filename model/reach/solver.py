@@ -27,8 +27,8 @@ covers every target: the target sits at the origin with heading 0 and speed v0.
    31 x 16 x 9 x 20 (x, y >= 0, v, theta) nodes = 5.36 M values, 10.7 MB as float16. Cells: 0.056 m
    (v_max 1, k = 1) to 0.41 m (v_max 3, k = 4) in position, v_max/8 in speed, 18 deg in heading.
    Tolerances: r = 0.3 m; along 0.3 / 0.5 / 0.75 m/s (v_max 1 / 2 / 3); across >= 0.3 m/s and
-   >= v0 * 0.63 rad (36 deg, two heading cells). Build: about 3 minutes on one core; the measured
-   time, size and float16 sign flips are in ``scripts/results/reachability.md``.
+   >= v0 * 0.63 rad (36 deg, two heading cells). Build: 138 s (single-threaded, measured on the
+   loaded 2-core sandbox); time, size and float16 sign flips are in ``scripts/results/reachability.md``.
 """
 
 from __future__ import annotations
