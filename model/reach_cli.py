@@ -12,6 +12,7 @@ def add_brs_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--v-max", type=float, nargs="+", help="maximum speeds, m/s (default: ReachConfig's)")
     p.add_argument("--default-guidance-scale", type=float, default=None,
                    help="guidance scale the service uses when a request gives none")
+    p.add_argument("--copy-from", help="reuse the reachable sets of this other bundle instead of solving them")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run_brs)
 
@@ -28,7 +29,13 @@ def run_brs(args: argparse.Namespace) -> int:
     if args.v_max:
         cfg = dataclasses.replace(cfg, v_max=tuple(sorted(args.v_max)))
     t0 = time.time()
-    cache = build_cache(cfg, loaded.data_cfg.dt, loaded.codec.cfg.chunk_steps, progress=not args.quiet)
+    if args.copy_from:
+        source = load_model(args.copy_from)
+        if source.reach_tensors is None or abs(source.data_cfg.dt - loaded.data_cfg.dt) > 1e-9:
+            raise ValueError(f"{args.copy_from} has no reachable sets for dt={loaded.data_cfg.dt}")
+        cfg, cache = source.reach_cfg, {k: v.numpy() for k, v in source.reach_tensors.items()}
+    else:
+        cache = build_cache(cfg, loaded.data_cfg.dt, loaded.codec.cfg.chunk_steps, progress=not args.quiet)
     path = add_reach(args.checkpoint, cfg, cache, args.default_guidance_scale)
     print(f"reachable sets for v_max={list(cfg.v_max)} built in {time.time() - t0:.0f} s, written to {path}")
     return 0

@@ -31,7 +31,7 @@ def run(args: argparse.Namespace) -> list[dict]:
     rows = []
     for steps in args.future_steps:
         per_scene = []
-        for scene in SCENES:
+        for scene in args.scenes:
             fc = Forecaster.load(Path(args.folds) / scene)
             spec = EvalSpec(future_steps=steps, num_samples=20, seed=args.seed, guidance_scale=args.guidance_scale,
                             max_windows=args.max_windows)
@@ -54,7 +54,7 @@ def markdown(rows: list[dict], args: argparse.Namespace, seconds: float) -> str:
                      f"{r['gt_feasibility']:.3f} | {r['cv_ade']:.3f}/{r['cv_fde']:.3f} | "
                      f"{r['cvs_ade']:.3f}/{r['cvs_fde']:.3f} |")
     cmd = (f"python scripts/benchmark_policy.py --folds {args.folds} --data-dir {args.data_dir} --label "
-           f"\"{args.label}\" --max-windows {args.max_windows} --seed {args.seed}"
+           f"\"{args.label}\" --max-windows {args.max_windows} --seed {args.seed} --scenes {' '.join(args.scenes)}"
            + (f" --guidance-scale {args.guidance_scale}" if args.guidance_scale is not None else ""))
     return (f"### {args.label}\n\nCommand: `{cmd}`  \nMachine: {platform.machine()} CPU sandbox, 2 cores  \n"
             f"Date: {datetime.date.today().isoformat()}  \nRun time: {seconds:.0f} s\n\n" + "\n".join(lines) + "\n")
@@ -69,13 +69,14 @@ def main() -> None:
     parser.add_argument("--max-windows", type=int, default=0, help="evenly spaced subset per scene (0: all)")
     parser.add_argument("--guidance-scale", type=float, default=None)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES), help="folds to evaluate (default: all five)")
     parser.add_argument("--append", default=str(RESULTS / "policy_runs.md"), help="markdown file to append to")
     args = parser.parse_args()
     torch.set_num_threads(2)
     t0 = time.time()
     rows = run(args)
     RESULTS.mkdir(exist_ok=True)
-    slug = args.label.replace(" ", "_")
+    slug = args.label.replace(" ", "_") + "_" + "-".join(args.scenes)
     (RESULTS / f"policy_{slug}.json").write_text(json.dumps(rows, indent=2) + "\n")
     with open(args.append, "a", encoding="utf-8") as handle:
         handle.write(markdown(rows, args, time.time() - t0) + "\n")
