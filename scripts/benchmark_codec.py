@@ -113,7 +113,8 @@ def main() -> None:
             "## 12-step futures (3 tokens)\n", table(rows, 12), "\n## 24-step futures (6 tokens)\n", table(rows, 24),
             "\n## Training time per fold (s)\n",
             "| scene | codec | seconds |\n|---|---|---|"] + \
-        [f"| {r['scene']} | {r['codec']} | {r['train_seconds']} |" for r in rows]
+        [f"| {'all folds (sum)' if r['scene'] == 'average' else r['scene']} | {r['codec']} | {r['train_seconds']} |"
+         for r in rows]
     (RESULTS / "codec.md").write_text("\n".join(text) + "\n")
     print((RESULTS / "codec.md").read_text())
 
