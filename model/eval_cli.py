@@ -25,14 +25,19 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_eval)
 
 
+METRIC_HEADER = "| windows | minADE | minFDE | MM | sample feas | GT feas | CV | CV-S |"
+
+
+def metric_cells(r: dict) -> str:
+    """The metric columns of one result row of ``model.evaluate.evaluate_scene`` (matches METRIC_HEADER)."""
+    return (f"| {r['windows']} | {r['ade']:.3f} | {r['fde']:.3f} | {r['multimodality']:.3f} "
+            f"| {r['sample_feasibility']:.3f} | {r['gt_feasibility']:.3f} "
+            f"| {r['cv_ade']:.3f}/{r['cv_fde']:.3f} | {r['cvs_ade']:.3f}/{r['cvs_fde']:.3f} |")
+
+
 def _table(rows: list[dict]) -> str:
-    head = "| scene | windows | minADE | minFDE | MM | feas | gt feas | CV | CV-S |"
-    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['scene']} | {r['windows']} | {r['ade']:.3f} | {r['fde']:.3f} | {r['multimodality']:.3f} "
-                     f"| {r['sample_feasibility']:.3f} | {r['gt_feasibility']:.3f} "
-                     f"| {r['cv_ade']:.3f}/{r['cv_fde']:.3f} "
-                     f"| {r['cvs_ade']:.3f}/{r['cvs_fde']:.3f} |")
+    lines = ["| scene " + METRIC_HEADER, "|---" * 9 + "|"]
+    lines += [f"| {r['scene']} " + metric_cells(r) for r in rows]
     return "\n".join(lines)
 
 

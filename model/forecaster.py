@@ -71,6 +71,7 @@ class Forecaster:
         self.table = self.codec.code_table().double().numpy()
         self.reach = reach
         self.encode_beam = int(loaded.manifest.get("encode_beam", 1))
+        self.context_source = loaded.manifest.get("context_source", "neighbors")
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> Forecaster:
@@ -94,7 +95,7 @@ class Forecaster:
             "chunk_steps": self.geo.chunk_steps, "max_tokens": pc.max_tokens,
             "default_tokens": int(m.get("default_tokens", min(3, pc.max_tokens))),
             "codebook_size": self.codec.cfg.codebook_size, "context_dim": self.data_cfg.context_dim,
-            "context_source": m.get("context_source", "neighbors"), "denoiser": pc.denoiser,
+            "context_source": self.context_source, "denoiser": pc.denoiser,
             "diffusion_steps": pc.diffusion_steps,
             "default_guidance_scale": float(m.get("default_guidance_scale", 0.0)) if self.reach else 0.0,
             "reachable_sets": self.reach.describe() if self.reach else [],
@@ -103,7 +104,7 @@ class Forecaster:
 
     # -- forecasting ------------------------------------------------------------------------------
     def _contexts(self, req: SceneRequest) -> list[np.ndarray] | None:
-        if req.contexts is not None or self.info["context_source"] == "caller":
+        if req.contexts is not None or self.context_source == "caller":
             return req.contexts  # given contexts win (evaluation passes the recording's own)
         dc = self.data_cfg
         return neighbor_context(req.histories, dc.context_sectors, dc.context_radius, self.geo.min_step)

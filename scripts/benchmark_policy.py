@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 
 from model.data.splits import SCENES
+from model.eval_cli import METRIC_HEADER, metric_cells
 from model.evaluate import EvalSpec, average, evaluate_scene
 from model.forecaster import Forecaster
 
@@ -46,13 +47,8 @@ def run(args: argparse.Namespace) -> list[dict]:
 
 
 def markdown(rows: list[dict], args: argparse.Namespace, seconds: float) -> str:
-    head = "| label | horizon | scene | windows | minADE | minFDE | MM | sample feas | GT feas | CV | CV-S |"
-    lines = [head, "|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        lines.append(f"| {r['label']} | 8→{r['future_steps']} | {r['scene']} | {r['windows']} | {r['ade']:.3f} | "
-                     f"{r['fde']:.3f} | {r['multimodality']:.3f} | {r['sample_feasibility']:.3f} | "
-                     f"{r['gt_feasibility']:.3f} | {r['cv_ade']:.3f}/{r['cv_fde']:.3f} | "
-                     f"{r['cvs_ade']:.3f}/{r['cvs_fde']:.3f} |")
+    lines = ["| label | horizon | scene " + METRIC_HEADER, "|---" * 11 + "|"]
+    lines += [f"| {r['label']} | 8→{r['future_steps']} | {r['scene']} " + metric_cells(r) for r in rows]
     cmd = (f"python scripts/benchmark_policy.py --folds {args.folds} --data-dir {args.data_dir} --label "
            f"\"{args.label}\" --max-windows {args.max_windows} --seed {args.seed} --scenes {' '.join(args.scenes)}"
            + (f" --guidance-scale {args.guidance_scale}" if args.guidance_scale is not None else ""))
