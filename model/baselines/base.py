@@ -1,0 +1,113 @@
+"""What the baselines share with ``model.forecaster.Forecaster``: the interface ``model.evaluate`` uses.
+
+``data_cfg``, ``geo`` (``.chunk_steps``), ``info`` (with ``default_guidance_scale``), ``forecast`` and
+``feasibility``. Requests are checked, featurised and split back into ``SceneForecast`` here; a
+subclass only samples one request. Each request runs as its own network batch, seeded by its own
+generator, so its result is bitwise the same whatever other requests it is sent with.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from model.baselines.store import LoadedBaseline
+from model.chunking import ChunkGeometry
+from model.config import DataConfig
+from model.forecaster import SceneForecast, SceneRequest
+from model.policy import history_features
+from model.scene import neighbor_context
+
+
+def reach_runtime(loaded, chunk_steps: int):
+    """``ReachRuntime`` of a loaded checkpoint's reachable sets, or None when it has none."""
+    if loaded.reach_tensors is None:
+        return None
+    from model.reach.runtime import ReachRuntime  # only checkpoints with reachable sets need it
+
+    return ReachRuntime.from_tensors(loaded.reach_cfg, loaded.reach_tensors, loaded.data_cfg.dt, chunk_steps)
+
+
+class BaselineForecaster:
+    """Shared request handling; subclasses set ``kind`` and implement ``_sample``."""
+
+    kind = "baseline"
+
+    def __init__(self, data_cfg: DataConfig, geo: ChunkGeometry, max_tokens: int, loaded: LoadedBaseline,
+                 reach=None):
+        self.data_cfg, self.geo, self.max_tokens = data_cfg, geo, max_tokens
+        self.loaded, self.manifest, self.reach = loaded, loaded.manifest, reach
+        self.context_source = self.manifest.get("context_source", "neighbors")
+
+    @property
+    def info(self) -> dict[str, Any]:
+        m = self.manifest
+        return {
+            "name": m.get("name", self.kind), "kind": self.kind, "version": m.get("version", "0"),
+            "checkpoint_sha256": m["files"]["weights.safetensors"]["sha256"], "dt": self.data_cfg.dt,
+            "obs_steps": self.data_cfg.obs_steps, "min_history": self.data_cfg.min_history,
+            "chunk_steps": self.geo.chunk_steps, "max_tokens": self.max_tokens,
+            "default_tokens": int(m.get("default_tokens", min(3, self.max_tokens))),
+            "context_dim": self.data_cfg.context_dim, "context_source": self.context_source,
+            "default_guidance_scale": float(m.get("default_guidance_scale", 0.0)) if self.reach else 0.0,
+            "reachable_sets": self.reach.describe() if self.reach else [],
+            "metrics": m.get("metrics", {}),
+        }
+
+    def saved_info(self) -> dict[str, Any]:
+        """The manifest's metadata, without what ``save_baseline`` writes itself."""
+        return {k: v for k, v in self.manifest.items() if k not in ("configs", "files", "format_version", "kind")}
+
+    def saved_reach(self):
+        """(ReachConfig, tensors) of the loaded reachable sets, or None."""
+        lb = self.loaded
+        return None if lb.reach_tensors is None else (lb.reach_cfg, lb.reach_tensors)
+
+    def features(self, req: SceneRequest) -> torch.Tensor:
+        """History features ``(A, obs_steps, 5 + context_dim)`` of a request's agents."""
+        dc = self.data_cfg
+        contexts = req.contexts
+        if contexts is None and self.context_source != "caller":
+            contexts = neighbor_context(req.histories, dc.context_sectors, dc.context_radius, self.geo.min_step)
+        feats = [history_features(h[None], None if contexts is None else contexts[i][None], dc.obs_steps,
+                                  dc.context_dim, self.geo.min_step) for i, h in enumerate(req.histories)]
+        return torch.as_tensor(np.concatenate(feats), dtype=torch.float32)
+
+    def check(self, req: SceneRequest) -> None:
+        """ValueError for a request this model cannot answer."""
+        if not 1 <= req.num_tokens <= self.max_tokens:
+            raise ValueError(f"num_tokens must be in [1, {self.max_tokens}]")
+        if req.num_samples < 1 or req.guidance_scale < 0 or not req.histories:
+            raise ValueError("num_samples must be >= 1, guidance_scale >= 0, and there must be agents")
+        for h in req.histories:
+            if h.ndim != 2 or h.shape[1] != 2 or len(h) < self.data_cfg.min_history or not np.isfinite(h).all():
+                raise ValueError(f"each history must be (T >= {self.data_cfg.min_history}, 2) finite points")
+
+    @torch.no_grad()
+    def forecast(self, requests: list[SceneRequest]) -> list[SceneForecast]:
+        """One ``SceneForecast`` per request: trajectories (A, S, num_tokens * chunk_steps, 2), world frame."""
+        for req in requests:
+            self.check(req)
+        return [self._forecast_one(req) for req in requests]
+
+    def _forecast_one(self, req: SceneRequest) -> SceneForecast:
+        hists = [h for h in req.histories for _ in range(req.num_samples)]  # agent-major rows
+        gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
+        traj, tokens = self._sample(req, self.features(req).repeat_interleave(req.num_samples, 0), hists, gen)
+        shape = (len(req.histories), req.num_samples)
+        feas = self.feasibility(hists, traj)
+        return SceneForecast(traj.reshape(*shape, *traj.shape[1:]), tokens.reshape(*shape, req.num_tokens),
+                             feas.reshape(shape))
+
+    def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
+                gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """World futures (R, num_tokens * chunk_steps, 2) and tokens (R, num_tokens) of R = A * S rows."""
+        raise NotImplementedError
+
+    def feasibility(self, histories: list[np.ndarray], futures: np.ndarray) -> np.ndarray:
+        """Hard reachability feasibility (B,) of futures (B, H, 2); 1.0 without reachable sets."""
+        if self.reach is None:
+            return np.ones(futures.shape[0])
+        return self.reach.feasibility(histories, futures)

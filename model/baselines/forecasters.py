@@ -1,0 +1,105 @@
+"""The two baseline forecasters, loaded from their checkpoints (``model.baselines.store``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.baselines.autoregressive import KIND as AR_KIND
+from model.baselines.autoregressive import ARConfig, TokenTransformer, draw_gumbel
+from model.baselines.base import BaselineForecaster, reach_runtime
+from model.baselines.continuous_sampler import sample_continuous
+from model.baselines.diffusion_bc import KIND as DBC_KIND
+from model.baselines.diffusion_bc import DiffusionBC, DiffusionBCConfig, agent_frames
+from model.baselines.store import load_baseline, save_baseline
+from model.chunking import ChunkGeometry, decode_from, start_frames
+from model.codec import HAQCodec
+from model.config import CodecConfig
+from model.forecaster import SceneRequest
+from model.reach.guidance import make_guidance, select_sets
+from model.reach.runtime import pad_histories
+from model.sampler import SampleNoise
+
+
+class DiffusionBCForecaster(BaselineForecaster):
+    """Continuous Diffusion-BC; ``guidance_scale > 0`` turns on reachability guidance (with reachable sets)."""
+
+    kind = DBC_KIND
+
+    def __init__(self, model: DiffusionBC, loaded):
+        dc = loaded.data_cfg
+        # Chunk geometry only for chunk_steps (tokens -> steps, reachability transitions) and min_step.
+        geo = ChunkGeometry(model.cfg.chunk_steps, 0.0, dc.stationary_speed * dc.dt)
+        super().__init__(dc, geo, model.cfg.max_steps // model.cfg.chunk_steps, loaded,
+                         reach_runtime(loaded, model.cfg.chunk_steps))
+        self.model = model
+
+    @classmethod
+    def load(cls, path: str | Path) -> DiffusionBCForecaster:
+        loaded = load_baseline(path, DBC_KIND)
+        model = DiffusionBC(loaded.config("diffusion_bc", DiffusionBCConfig))
+        return cls(loaded.load_into(model, "model"), loaded)
+
+    def save(self, path: str | Path) -> Path:
+        """Write this model again as a checkpoint (same configs, weights, reachable sets and metadata)."""
+        return save_baseline(path, self.kind, self.data_cfg, {"diffusion_bc": self.model.cfg}, {"model": self.model},
+                             self.saved_info(), self.saved_reach())
+
+    def _guidance(self, hists: list[np.ndarray], origin: torch.Tensor, heading: torch.Tensor):
+        rt = self.reach
+        hist, lengths = pad_histories(hists, rt.history_keep)
+        sets = select_sets(rt.field, hist, rt.cfg.speed_margin, lengths)
+        return make_guidance(rt.field, lambda x: self.model.to_world(x, origin, heading), hist, sets, 1.0,
+                             self.geo.chunk_steps, rt.cfg.softness, lengths)
+
+    def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
+                gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+        rows, steps = len(hists), req.num_tokens * self.geo.chunk_steps
+        noise = SampleNoise.draw(gen, rows, steps, 2, self.model.cfg.diffusion_steps)
+        origin, heading = agent_frames(req.histories, self.geo.min_step)
+        origin = origin.repeat_interleave(req.num_samples, 0)
+        heading = heading.repeat_interleave(req.num_samples, 0)
+        hook = None
+        if self.reach is not None and req.guidance_scale > 0:
+            hook = self._guidance(hists, origin, heading)
+        x = sample_continuous(self.model, self.model.encode_history(feats), noise, req.guidance_scale, hook)
+        traj = self.model.to_world(x, origin, heading).double().numpy()
+        return traj, np.full((rows, req.num_tokens), -1, np.int64)  # no tokens: -1
+
+
+class AutoregressiveForecaster(BaselineForecaster):
+    """Transformer-discrete: tokens sampled one by one, decoded by the codec; no guidance."""
+
+    kind = AR_KIND
+
+    def __init__(self, model: TokenTransformer, codec: HAQCodec, loaded):
+        dc, cc = loaded.data_cfg, codec.cfg
+        geo = ChunkGeometry(cc.chunk_steps, cc.scale_floor, dc.stationary_speed * dc.dt)
+        super().__init__(dc, geo, model.cfg.max_tokens, loaded, reach_runtime(loaded, cc.chunk_steps))
+        self.model, self.codec = model, codec
+        self.table = codec.code_table().double().numpy()
+
+    @classmethod
+    def load(cls, path: str | Path) -> AutoregressiveForecaster:
+        loaded = load_baseline(path, AR_KIND)
+        model = TokenTransformer(loaded.config("autoregressive", ARConfig))
+        codec = HAQCodec(loaded.config("codec", CodecConfig))
+        return cls(loaded.load_into(model, "model"), loaded.load_into(codec, "codec"), loaded)
+
+    def save(self, path: str | Path) -> Path:
+        """Write this model again as a checkpoint (same configs, weights, reachable sets and metadata)."""
+        configs = {"autoregressive": self.model.cfg, "codec": self.codec.cfg}
+        return save_baseline(path, self.kind, self.data_cfg, configs, {"model": self.model, "codec": self.codec},
+                             self.saved_info(), self.saved_reach())
+
+    @property
+    def info(self):
+        return dict(super().info, codebook_size=self.codec.cfg.codebook_size, default_guidance_scale=0.0)
+
+    def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
+                gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+        gumbel = draw_gumbel(gen, len(hists), req.num_tokens, self.model.cfg.codebook_size)
+        tokens = self.model.sample(self.model.encode_history(feats), gumbel).numpy()
+        return decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo), tokens

@@ -1,0 +1,191 @@
+"""Training the baselines on the same windows as our policy, and writing their checkpoints. No argparse here.
+
+The codec bundle (``codec_from``) supplies the data config, the codec (Transformer-discrete's tokens
+and their closed-loop encoding beam) and the reachable sets, which are copied into the checkpoint.
+Windows are ``model.train.job_windows``: ETH/UCY train / val splits of a fold, or synthetic walkers.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import datetime
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from model.baselines.autoregressive import KIND as AR_KIND
+from model.baselines.autoregressive import ARConfig, TokenTransformer
+from model.baselines.diffusion_bc import KIND as DBC_KIND
+from model.baselines.diffusion_bc import DiffusionBC, DiffusionBCConfig, future_displacements
+from model.baselines.history import random_truncation
+from model.baselines.store import save_baseline
+from model.bundle import LoadedModel, load_model
+from model.config import DataConfig, TrainConfig, to_dict
+from model.data.windows import Windows
+from model.policy import history_features
+from model.train import TrainJob, geometry, job_windows
+from model.train_policy import window_tokens
+
+KINDS = (DBC_KIND, AR_KIND)
+
+
+@dataclass(frozen=True)
+class BaselineTrainConfig:
+    seed: int = 0
+    epochs: int = 40  # passes (of at most max_batches_per_epoch batches) over the training windows
+    batch_size: int = 128
+    lr: float = 1e-3  # AdamW, cosine-annealed over the epochs
+    weight_decay: float = 1e-4
+    max_batches_per_epoch: int = 400  # 0: the whole split each epoch
+
+
+@dataclass(frozen=True)
+class BaselineJob:
+    kind: str  # "diffusion-bc" or "autoregressive"
+    out: Path
+    codec_from: Path  # bundle giving the data config, the codec, the encode beam and the reachable sets
+    data_dir: Path | None = None  # None: synthetic walkers (tests, smoke runs)
+    scene: str = "all"
+    diffusion: DiffusionBCConfig = DiffusionBCConfig()
+    autoregressive: ARConfig = ARConfig()
+    train: BaselineTrainConfig = BaselineTrainConfig()
+    encode_beam: int = 0  # closed-loop encoding beam of the AR targets (0: the bundle's, as its policy used)
+    val_stride: int = 1  # use every n-th validation window (speed)
+    synthetic_recordings: int = 4  # recordings of synthetic walkers when data_dir is None
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class Split:
+    feats: np.ndarray  # (N, obs, F) history features
+    target: torch.Tensor  # (N, T, 2) displacements (Diffusion-BC) or (N, tau) tokens (AR)
+    mask: torch.Tensor  # (N, T) or (N, tau) True where real
+
+
+def _features(w: Windows, dc: DataConfig) -> np.ndarray:
+    return history_features(w.history, w.context[:, :dc.obs_steps], dc.obs_steps, dc.context_dim,
+                            dc.stationary_speed * dc.dt)
+
+
+@torch.no_grad()
+def validation_loss(model: nn.Module, split: Split, seed: int) -> float:
+    """Mean loss on fixed noise (a stable number for picking the best epoch)."""
+    model.eval()
+    gen = torch.Generator().manual_seed(seed)
+    f = torch.as_tensor(split.feats, dtype=torch.float32)
+    return float(np.mean([float(model.loss(f[i:i + 1024], split.target[i:i + 1024], split.mask[i:i + 1024], gen))
+                          for i in range(0, len(f), 1024)]))
+
+
+def fit(model: nn.Module, train: Split, val: Split, tc: BaselineTrainConfig, min_history: int, desc: str,
+        progress: bool = True) -> dict:
+    """Train ``model`` (with ``loss(feats, target, mask)``) in place; keep the epoch of lowest validation loss."""
+    torch.manual_seed(tc.seed)
+    rng = np.random.default_rng(tc.seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(tc.epochs, 1))
+    best, best_state, history = None, copy.deepcopy(model.state_dict()), []
+    bar = tqdm(range(tc.epochs), desc=desc, disable=not progress)
+    for epoch in bar:
+        t0 = time.time()
+        model.train()
+        f = torch.as_tensor(random_truncation(train.feats, rng, model.cfg.history_dropout, min_history),
+                            dtype=torch.float32)
+        order = torch.as_tensor(rng.permutation(len(f)))
+        n_batches = max(len(order) // tc.batch_size, 1)
+        if tc.max_batches_per_epoch:
+            n_batches = min(n_batches, tc.max_batches_per_epoch)
+        for b in range(n_batches):
+            idx = order[b * tc.batch_size:(b + 1) * tc.batch_size]
+            loss = model.loss(f[idx], train.target[idx], train.mask[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        sched.step()
+        v = validation_loss(model, val, tc.seed)
+        history.append({"epoch": epoch, "loss": float(loss.detach()), "val_loss": v,
+                        "seconds": round(time.time() - t0, 2)})
+        bar.set_postfix(loss=f"{float(loss.detach()):.4f}", val=f"{v:.4f}")
+        if best is None or v < best:
+            best, best_state = v, copy.deepcopy(model.state_dict())
+    model.load_state_dict(best_state)
+    model.eval()
+    best_epoch = min(history, key=lambda h: h["val_loss"])["epoch"] if history else None
+    return {"val_loss": best, "best_epoch": best_epoch, "epochs": len(history),
+            "epoch_seconds": round(float(np.mean([h["seconds"] for h in history])), 2) if history else 0.0}
+
+
+def _diffusion_split(w: Windows, dc: DataConfig, max_steps: int) -> Split:
+    disp, mask = future_displacements(w.history, w.future[:, :max_steps], w.future_len, dc.stationary_speed * dc.dt)
+    return Split(_features(w, dc), torch.as_tensor(disp, dtype=torch.float32), torch.as_tensor(mask))
+
+
+def train_diffusion_bc(job: BaselineJob, source: LoadedModel, train: Windows, val: Windows):
+    """A trained ``DiffusionBC``, its metrics and its config."""
+    dc, chunk = source.data_cfg, source.codec.cfg.chunk_steps
+    cfg = dataclasses.replace(job.diffusion, obs_steps=dc.obs_steps, context_dim=dc.context_dim, chunk_steps=chunk,
+                              max_steps=(dc.future_steps // chunk) * chunk)
+    tr, va = _diffusion_split(train, dc, cfg.max_steps), _diffusion_split(val, dc, cfg.max_steps)
+    model = DiffusionBC(cfg)
+    model.history.normalizer.fit(torch.as_tensor(tr.feats, dtype=torch.float32))
+    model.future_norm.fit(tr.target[tr.mask])
+    metrics = fit(model, tr, va, job.train, dc.min_history, DBC_KIND, job.progress)
+    return model, metrics, {"diffusion_bc": cfg}, {"model": model}
+
+
+def train_autoregressive(job: BaselineJob, source: LoadedModel, train: Windows, val: Windows):
+    """A trained ``TokenTransformer`` on the codec's closed-loop tokens, its metrics and configs."""
+    dc, codec = source.data_cfg, source.codec
+    cfg = dataclasses.replace(job.autoregressive, obs_steps=dc.obs_steps, context_dim=dc.context_dim,
+                              codebook_size=codec.cfg.codebook_size,
+                              max_tokens=dc.future_steps // codec.cfg.chunk_steps)
+    geo, table = geometry(dc, codec.cfg), codec.code_table().double().numpy()
+    beam = job.encode_beam or int(source.manifest.get("encode_beam", 1))
+
+    def split(w: Windows) -> Split:
+        tokens, mask = window_tokens(w, table, geo, cfg.max_tokens, beam)
+        return Split(_features(w, dc), torch.as_tensor(tokens), torch.as_tensor(mask))
+
+    model = TokenTransformer(cfg)
+    tr = split(train)
+    model.history.normalizer.fit(torch.as_tensor(tr.feats, dtype=torch.float32))
+    metrics = fit(model, tr, split(val), job.train, dc.min_history, AR_KIND, job.progress)
+    return model, dict(metrics, encode_beam=beam), {"autoregressive": cfg, "codec": codec.cfg}, \
+        {"model": model, "codec": codec}
+
+
+def run_baseline_training(job: BaselineJob) -> Path:
+    """Train the baseline ``job.kind`` and write its checkpoint to ``job.out``; returns its path."""
+    if job.kind not in KINDS:
+        raise ValueError(f"unknown baseline kind {job.kind!r}; expected one of {KINDS}")
+    if job.train.epochs < 1 or job.train.batch_size < 1:
+        raise ValueError("epochs and batch_size must be >= 1")
+    source = load_model(job.codec_from)
+    t0 = time.time()
+    train, val, provenance = job_windows(TrainJob(
+        out=job.out, data_dir=job.data_dir, scene=job.scene, data=source.data_cfg,
+        train=TrainConfig(seed=job.train.seed), val_stride=job.val_stride,
+        synthetic_recordings=job.synthetic_recordings, progress=job.progress))
+    if not len(train) or not len(val):
+        raise ValueError(f"no training or validation windows (train {len(train)}, val {len(val)})")
+    trainer = train_diffusion_bc if job.kind == DBC_KIND else train_autoregressive
+    _, metrics, configs, modules = trainer(job, source, train, val)
+    metrics["train_seconds"] = round(time.time() - t0, 1)
+    src = source.manifest
+    info = {
+        "name": f"{job.kind}-{provenance.get('scene', provenance['source'])}", "version": "0.1.0",
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "provenance": dict(provenance, codec_from=str(job.codec_from),
+                           codec_from_sha256=src["files"]["weights.safetensors"]["sha256"]),
+        "train_config": to_dict(job.train), "context_source": "neighbors", "default_tokens": 3,
+        "default_guidance_scale": float(src.get("default_guidance_scale", 0.0)) if job.kind == DBC_KIND else 0.0,
+        "metrics": metrics, "train_seconds": metrics["train_seconds"],
+    }
+    reach = None if source.reach_tensors is None else (source.reach_cfg, source.reach_tensors)
+    return save_baseline(job.out, job.kind, source.data_cfg, configs, modules, info, reach)
