@@ -1,4 +1,4 @@
-"""The ``reachcast`` console script: train, eval, brs, serve."""
+"""The ``reachcast`` console script: train, eval, brs, train-baseline, serve."""
 
 from __future__ import annotations
 
@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
     from model.reach_cli import add_brs_parser
 
     add_brs_parser(sub)
+    from model.baselines.cli import add_train_baseline_parser
+
+    add_train_baseline_parser(sub)
     try:
         from service.cli import add_serve_parser
     except ImportError:  # the service is optional for model-only installs
