@@ -54,10 +54,15 @@ def forecast_windows(fc: Forecaster, w: Windows, spec: EvalSpec, progress: bool 
 def evaluate_scene(fc: Forecaster, data_dir: str, scene: str, spec: EvalSpec, progress: bool = False) -> dict:
     """Metrics of the model and the CV / CV-S baselines on one scene's test windows."""
     w = test_windows(fc, data_dir, scene, spec)
-    truth = w.future[:, :spec.future_steps]
     t0 = time.time()
     samples, feas = forecast_windows(fc, w, spec, progress)
-    seconds = time.time() - t0
+    return score_windows(fc, w, samples, feas, spec, scene, time.time() - t0)
+
+
+def score_windows(fc: Forecaster, w: Windows, samples: np.ndarray, feas: np.ndarray, spec: EvalSpec,
+                  scene: str, seconds: float) -> dict:
+    """evaluate_scene's metrics from samples already drawn by forecast_windows (for callers that keep them)."""
+    truth = w.future[:, :spec.future_steps]
     rng = np.random.default_rng(spec.seed)
     ade, fde = min_ade_fde(samples, truth)
     cv = constant_velocity(w.history, spec.future_steps)

@@ -1,0 +1,225 @@
+"""Tables and figures of scripts/benchmark_accuracy.py, from its cached cells (no model is run here except for
+the handful of example windows)."""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import shlex
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.evaluate import EvalSpec, forecast_windows, test_windows
+
+EXAMPLES_PER_SCENE = 2  # example windows per scene in the figure
+EXAMPLE_POOL = 200  # examples: the windows with the largest true displacement among the first this many
+PRIORITY = ("ours", "ours_ng", "plainvq", "mlp", "dbc", "dbc_g", "ar")  # whose windows give CV / CV-S
+
+
+@dataclass
+class Report:
+    args: argparse.Namespace
+    rows: list  # the selected Row objects, table order
+    model_rows: list  # the rows that were evaluated (CV / CV-S come from these)
+    cache: dict
+    missing: dict[str, str]  # row key -> why it was not run
+    cell_key: Callable
+    seconds: float
+    argv: list[str] = field(default_factory=list)
+
+    def cell(self, row, scene: str, steps: int) -> dict | None:
+        return self.cache.get(self.cell_key(row, scene, steps, self.args))
+
+    def source(self, scene: str, steps: int) -> dict | None:
+        """The model cell whose windows carry the CV / CV-S numbers for (scene, steps)."""
+        ranked = sorted(self.model_rows, key=lambda r: PRIORITY.index(r.key) if r.key in PRIORITY else 99)
+        return next((c for r in ranked if (c := self.cell(r, scene, steps)) is not None), None)
+
+    def values(self, row, scene: str, steps: int) -> dict | None:
+        """windows, ade, fde, mm, feas (and the ADE-vs-horizon curve) of one row on one scene, or None."""
+        if row.folds:
+            c = self.cell(row, scene, steps)
+            prefix = ""
+        else:
+            c = self.source(scene, steps)
+            prefix = row.key + "_"
+        if c is None:
+            return None
+        feas = c[prefix + "feasibility"] if prefix else c["sample_feasibility"]
+        return {"windows": c["windows"], "ade": c[prefix + "ade"], "fde": c[prefix + "fde"],
+                "mm": c[prefix + "multimodality"], "feas": feas,
+                "curve": c.get(prefix + "ade_by_horizon"), "gt_feas": c["gt_feasibility"]}
+
+    def average(self, row, steps: int) -> dict | None:
+        per = [self.values(row, s, steps) for s in self.args.scenes]
+        if any(v is None for v in per):
+            return None
+        avg = {k: float(np.mean([v[k] for v in per])) for k in ("ade", "fde", "mm", "feas", "gt_feas")}
+        avg["windows"] = int(sum(v["windows"] for v in per))
+        avg["curve"] = np.mean([v["curve"] for v in per], axis=0).tolist() if all(v["curve"] for v in per) else None
+        return avg
+
+
+# -- markdown ---------------------------------------------------------------------------------------------
+def _full_table(report: Report, steps: int, scene: str | None) -> str:
+    lines = ["| method | windows | minADE@20 | minFDE@20 | multimodality | sample feasibility |", "|---" * 6 + "|"]
+    gt = None
+    for row in report.rows:
+        v = report.average(row, steps) if scene is None else report.values(row, scene, steps)
+        if v is None:
+            lines.append(f"| {row.label} | not run | | | | |")
+            continue
+        gt = v["gt_feas"]
+        lines.append(f"| {row.label} | {v['windows']} | {v['ade']:.3f} | {v['fde']:.3f} | {v['mm']:.3f} "
+                     f"| {v['feas']:.3f} |")
+    note = f"\n\nGround-truth feasibility on these windows: {gt:.3f}." if gt is not None else ""
+    return "\n".join(lines) + note
+
+
+def _scene_matrix(report: Report, steps: int) -> str:
+    scenes = report.args.scenes
+    lines = ["| method | " + " | ".join(scenes) + " | average |", "|---" * (len(scenes) + 2) + "|"]
+    for row in report.rows:
+        cells = []
+        for v in [report.values(row, s, steps) for s in scenes] + [report.average(row, steps)]:
+            cells.append("not run" if v is None else f"{v['ade']:.3f}/{v['fde']:.3f}")
+        lines.append(f"| {row.label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _machine() -> str:
+    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    return (f"{platform.machine()} CPU sandbox, {os.cpu_count()} cores, {mem:.0f} GB, shared with other jobs "
+            f"(torch {torch.__version__}, {torch.get_num_threads()} threads)")
+
+
+def markdown(report: Report, figures: dict[str, str]) -> str:
+    a = report.args
+    cell_seconds = sum(c.get("cell_seconds", 0.0) for c in report.cache.values()
+                       if c.get("row") in {r.key for r in report.model_rows})
+    cmd = "python scripts/benchmark_accuracy.py " + shlex.join(report.argv)
+    out = [
+        "# Accuracy on ETH/UCY, leave-one-scene-out", "",
+        f"Command: `{cmd}`  ", f"Machine: {_machine()}  ", f"Date: {datetime.date.today().isoformat()}  ",
+        f"Run time: {report.seconds:.0f} s for this invocation; {cell_seconds:.0f} s of evaluation in all cells "
+        "(cached cells included)", "",
+        f"Each fold's checkpoint (`{a.folds_root}/<dir>/<scene>`) on its held-out test scene; best of "
+        f"{a.num_samples}, each minimum over the samples taken separately (Social-GAN style); seed {a.seed}; "
+        f"at most {a.max_windows or 'all'} evenly spaced test windows per scene (counts in the tables). "
+        "CV and CV-S (Gaussian heading noise, σ = 25°) run on the same windows in the same run. "
+        "Multimodality: mean l2 distance between 20 random pairs of samples of one input. Sample feasibility: "
+        "share of the samples' chunk transitions inside the backward reachable sets. Raw cells: `accuracy.json`.",
+    ]
+    not_run = [(r, report.missing[r.key]) for r in report.rows if r.key in report.missing]
+    if not_run:
+        out += ["", "Not run:", ""] + [f"- {r.label}: {why}" for r, why in not_run]
+    for steps in a.future_steps:
+        out += ["", f"## 8→{steps}", "", f"### Average over the scenes ({', '.join(a.scenes)})", "",
+                _full_table(report, steps, None),
+                "", "### Per scene (minADE/minFDE@20, m)", "", _scene_matrix(report, steps), "",
+                "<details><summary>per-scene tables with every column</summary>", ""]
+        for scene in a.scenes:
+            out += [f"#### {scene}", "", _full_table(report, steps, scene), ""]
+        out += ["</details>"]
+    if "horizon" in figures:
+        out += ["", "## minADE@20 against the horizon", "",
+                f"From the 8→{max(a.future_steps)} samples: minADE@20 over the first h steps, averaged over the "
+                "scenes.", "", f"![ADE against horizon]({figures['horizon']})", "", figures["horizon_table"]]
+    if "examples" in figures:
+        out += ["", "## Example forecasts of ours (full)", "", figures["examples_note"], "",
+                f"![examples]({figures['examples']})"]
+    return "\n".join(out) + "\n"
+
+
+# -- figures ----------------------------------------------------------------------------------------------
+def draw_figures(report: Report, out: Path, example_model) -> dict[str, str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    figures: dict[str, str] = {}
+    _horizon_figure(report, out, figures)
+    if example_model is not None:
+        _examples_figure(report, out, example_model, figures)
+    return figures
+
+
+def _horizon_figure(report: Report, out: Path, figures: dict[str, str]) -> None:
+    import matplotlib.pyplot as plt
+
+    steps = max(report.args.future_steps)
+    curves = {r.label: c["curve"] for r in report.rows if r.curve and (c := report.average(r, steps)) and c["curve"]}
+    if not curves:
+        return
+    dt = 0.4  # ETH/UCY step (s)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for label, curve in curves.items():
+        h = np.arange(4, 4 + len(curve))
+        ax.plot(h * dt, curve, marker="o", markersize=3, label=label)
+    ax.set_xlabel("horizon (s)")
+    ax.set_ylabel("minADE@20 (m)")
+    ax.set_title(f"ETH/UCY leave-one-scene-out, mean over {', '.join(report.args.scenes)}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "accuracy_horizon.png", dpi=120)
+    plt.close(fig)
+    shown = [h for h in (4, 8, 12, 16, 20, 24) if h <= steps]
+    lines = ["| method | " + " | ".join(f"h={h}" for h in shown) + " |", "|---" * (len(shown) + 1) + "|"]
+    lines += [f"| {label} | " + " | ".join(f"{c[h - 4]:.3f}" for h in shown) + " |" for label, c in curves.items()]
+    figures.update(horizon="accuracy_horizon.png", horizon_table="\n".join(lines))
+
+
+def _pick_examples(w, steps: int) -> np.ndarray:
+    pool = min(len(w), EXAMPLE_POOL)
+    disp = np.linalg.norm(w.future[:pool, steps - 1] - w.history[:pool, -1], axis=-1)
+    return np.argsort(-disp, kind="stable")[:EXAMPLES_PER_SCENE]
+
+
+def _examples_figure(report: Report, out: Path, example_model, figures: dict[str, str]) -> None:
+    import matplotlib.pyplot as plt
+
+    loader, row = example_model
+    a = report.args
+    steps = max(a.future_steps)
+    spec = EvalSpec(future_steps=steps, num_samples=a.num_samples, seed=a.seed, guidance_scale=row.scale,
+                    max_windows=a.max_windows)
+    panels = []
+    for scene in a.scenes:
+        fc = loader(scene)
+        if fc is None:
+            continue
+        w = test_windows(fc, a.data_dir, scene, spec)
+        idx = _pick_examples(w, steps)
+        samples, _ = forecast_windows(fc, w.select(idx), replace(spec, batch_windows=len(idx)))
+        panels += [(scene, int(i), w.history[i], w.future[i, :steps], samples[j]) for j, i in enumerate(idx)]
+    if not panels:
+        return
+    nrow = (len(panels) + EXAMPLES_PER_SCENE - 1) // EXAMPLES_PER_SCENE
+    fig, axes = plt.subplots(nrow, EXAMPLES_PER_SCENE, figsize=(4.2 * EXAMPLES_PER_SCENE, 3.8 * nrow), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.axis("off")
+    for ax, (scene, i, hist, truth, samp) in zip(axes.flat, panels):
+        for k, s in enumerate(samp):
+            ax.plot(s[:, 0], s[:, 1], color="tab:blue", alpha=0.35, lw=0.8, label="20 samples" if k == 0 else None)
+        ax.plot(hist[:, 0], hist[:, 1], "k.-", label="history (3.2 s)")
+        ax.plot(np.r_[hist[-1:, 0], truth[:, 0]], np.r_[hist[-1:, 1], truth[:, 1]], color="tab:green", lw=2,
+                label="ground truth")
+        ade = np.linalg.norm(samp - truth, axis=-1).mean(-1).min()
+        ax.set_title(f"{scene}, window {i}: minADE {ade:.2f} m", fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend(fontsize=7, loc="best")
+    fig.suptitle(f"ours (full), 8→{steps}, guidance scale {row.scale:g}, seed {a.seed}")
+    fig.tight_layout()
+    fig.savefig(out / "accuracy_examples.png", dpi=110)
+    plt.close(fig)
+    figures.update(examples="accuracy_examples.png", examples_note=(
+        f"Per scene, the {EXAMPLES_PER_SCENE} test windows with the largest true displacement over 8→{steps} among "
+        f"the first {EXAMPLE_POOL} evaluated windows; black: history, green: ground truth, blue: the "
+        f"{a.num_samples} samples (metres, world frame)."))

@@ -1,0 +1,266 @@
+"""Accuracy tables on ETH/UCY leave-one-scene-out: our variants, the paper's ablations and baselines.
+
+Every row is a per-fold checkpoint directory ``<folds-root>/<dir>/<scene>`` plus a guidance scale, run
+on its held-out test scene at 8->12 and 8->24 with ``model.evaluate`` (best of 20, each minimum over the
+20 samples taken separately, as Social-GAN does). CV and CV-S are computed on the same windows in the
+same run. Each (row, scene, horizon) cell is cached in ``<out-dir>/accuracy.json`` (metrics only, no
+samples), so a re-run resumes; ``--force`` redoes the selected cells.
+
+    python scripts/benchmark_accuracy.py --data-dir ../shared/data/eth_ucy [--rows ours cv] [--train]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.data.splits import SCENES
+from model.evaluate import EvalSpec, forecast_windows, score_windows, test_windows
+from model.metrics import constant_velocity, constant_velocity_sampled, multimodality
+
+REPO = Path(__file__).resolve().parent.parent
+RESULTS = REPO / "scripts" / "results"
+FIRST_H = 4  # shortest horizon (steps) of the ADE-vs-horizon curve
+
+# Training commands of the rows (run by --train for missing folds, from the repository root). Placeholders:
+# {data} data dir, {root} folds root, {out} the row's folder, {fold} the fold's folder, {scene} the scene.
+_OURS = ("REACH_FROM=model/weights/default bash scripts/train_folds.sh {data} {out} --codec-epochs 20 "
+         "--max-batches 300 --policy-epochs 8 --beam 1 --threads 2")  # trains every missing fold of {out}
+_MLP = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds/{scene} {fold}.tmp && reachcast train "
+        "--data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --denoiser mlp --policy-epochs 8 "
+        "--max-batches 300 --beam 1 --threads 2 --quiet && reachcast brs --checkpoint {fold}.tmp --copy-from "
+        "model/weights/default --default-guidance-scale 1.0 && mv {fold}.tmp {fold}")
+_BASELINE = ("reachcast train-baseline --kind {kind} --codec-from {root}/folds/{scene} --data-dir {data} "
+             "--scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads 2 --quiet")
+
+
+@dataclass(frozen=True)
+class Row:
+    key: str  # short name for --rows
+    label: str  # name in the tables
+    folds: str = ""  # folder under --folds-root with one checkpoint per scene; "" for CV / CV-S
+    scale: float = 0.0  # guidance scale at sampling time
+    train: str = ""  # shell template that trains a missing fold (see the placeholders above)
+    curve: bool = False  # drawn in the ADE-vs-horizon figure
+
+
+ROWS = (
+    Row("cv", "CV (constant velocity)", curve=False),
+    Row("cvs", "CV-S (σ = 25°)", curve=True),
+    Row("dbc", "Diffusion-BC", "folds_dbc", 0.0, _BASELINE.replace("{kind}", "diffusion-bc"), curve=True),
+    Row("dbc_g", "Diffusion-BC + guidance", "folds_dbc", 1.0, _BASELINE.replace("{kind}", "diffusion-bc")),
+    Row("ar", "Transformer-discrete (AR)", "folds_ar", 0.0, _BASELINE.replace("{kind}", "autoregressive"),
+        curve=True),
+    Row("mlp", "ours, MLP denoiser", "folds_mlp", 1.0, _MLP),
+    Row("ours_ng", "ours, no guidance", "folds", 0.0, _OURS, curve=True),
+    Row("plainvq", "ours, plain VQ-VAE", "folds_plainvq", 1.0, _OURS + " --plain-vq"),
+    Row("ours", "ours (full)", "folds", 1.0, _OURS, curve=True),
+)
+BY_KEY = {r.key: r for r in ROWS}
+BASELINE_KEYS = ("cv", "cvs")  # computed inside every model row's cells
+
+
+def load_model(path: Path):
+    """A checkpoint through model.loading when present (it also knows the baselines), else a Forecaster."""
+    if importlib.util.find_spec("model.loading") is not None:
+        from model.loading import load_forecaster
+
+        return load_forecaster(path)
+    from model.forecaster import Forecaster
+
+    return Forecaster.load(path)
+
+
+def fold_dir(args: argparse.Namespace, row: Row, scene: str) -> Path:
+    return Path(args.folds_root) / row.folds / scene
+
+
+def checkpoint_id(fold: Path) -> str:
+    """Fingerprint of a fold's manifest, so that a retrained checkpoint invalidates its cached cells."""
+    return hashlib.sha256((fold / "manifest.json").read_bytes()).hexdigest()[:16]
+
+
+def present(fold: Path) -> bool:
+    return (fold / "manifest.json").is_file()
+
+
+def cell_key(row: Row, scene: str, steps: int, args: argparse.Namespace) -> str:
+    return f"{row.key}|{scene}|8-{steps}|seed={args.seed}|windows={args.max_windows}"
+
+
+# -- training ---------------------------------------------------------------------------------------------
+def train_missing(args: argparse.Namespace, rows: list[Row]) -> None:
+    """Run each row's training template for its missing folds; our own folds first (others copy their codec)."""
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}")
+    done: set[Path] = set()
+    for row in sorted(rows, key=lambda r: r.folds != "folds"):
+        for scene in args.scenes:
+            fold = fold_dir(args, row, scene)
+            if fold in done or present(fold) or not row.train:
+                continue
+            cmd = row.train.format(data=args.data_dir, root=args.folds_root, out=Path(args.folds_root) / row.folds,
+                                   fold=fold, scene=scene)
+            print(f"[train] {row.label} / {scene}: {cmd}", flush=True)
+            rc = subprocess.run(cmd, shell=True, cwd=REPO, env=env).returncode
+            done.add(fold)
+            if rc or not present(fold):
+                print(f"[train] {row.label} / {scene}: failed (exit {rc}); the row stays 'not run' there", flush=True)
+
+
+# -- one cell ---------------------------------------------------------------------------------------------
+def ade_by_horizon(samples: np.ndarray, truth: np.ndarray) -> list[float]:
+    """minADE@K over the first h steps, h = FIRST_H..T: samples (N, K, T, 2), truth (N, T, 2)."""
+    dist = np.linalg.norm(samples - truth[:, None], axis=-1)  # (N, K, T)
+    csum = np.cumsum(dist, axis=-1)
+    return [float((csum[..., h - 1] / h).min(1).mean()) for h in range(FIRST_H, truth.shape[1] + 1)]
+
+
+def sample_feasibility(fc, history: np.ndarray, samples: np.ndarray, batch: int = 64) -> float:
+    """Mean hard feasibility of samples (N, K, T, 2) after their histories (N, H, 2), in batches of windows."""
+    k = samples.shape[1]
+    out = []
+    for i in range(0, len(history), batch):
+        hist = np.repeat(history[i:i + batch], k, axis=0)
+        out.append(fc.feasibility(list(hist), samples[i:i + batch].reshape(-1, *samples.shape[2:])))
+    return float(np.concatenate(out).mean()) if out else float("nan")
+
+
+def baseline_extras(fc, w, spec: EvalSpec) -> dict:
+    """CV / CV-S multimodality, feasibility and ADE-vs-horizon. The CV-S samples are the ones score_windows
+    drew (the first draw of default_rng(seed)), so these match its cvs_ade / cvs_fde."""
+    truth = w.future[:, :spec.future_steps]
+    cv = constant_velocity(w.history, spec.future_steps)[:, None]
+    cvs = constant_velocity_sampled(w.history, spec.future_steps, spec.num_samples, np.random.default_rng(spec.seed))
+    return {
+        "cv_multimodality": 0.0, "cv_feasibility": sample_feasibility(fc, w.history, cv),
+        "cvs_multimodality": multimodality(cvs, np.random.default_rng(spec.seed)),
+        "cvs_feasibility": sample_feasibility(fc, w.history, cvs),
+        "cv_ade_by_horizon": ade_by_horizon(cv, truth), "cvs_ade_by_horizon": ade_by_horizon(cvs, truth),
+    }
+
+
+def run_cell(fc, row: Row, scene: str, steps: int, args: argparse.Namespace) -> dict:
+    t0 = time.time()
+    spec = EvalSpec(future_steps=steps, num_samples=args.num_samples, seed=args.seed, guidance_scale=row.scale,
+                    max_windows=args.max_windows)
+    w = test_windows(fc, args.data_dir, scene, spec)
+    t1 = time.time()
+    samples, feas = forecast_windows(fc, w, spec, progress=True)
+    cell = score_windows(fc, w, samples, feas, spec, scene, time.time() - t1)
+    cell.update(baseline_extras(fc, w, spec))
+    if not np.isclose(cell["cvs_ade"], cell["cvs_ade_by_horizon"][-1]):  # score_windows changed its draws
+        raise RuntimeError("CV-S samples differ from score_windows'; update baseline_extras")
+    cell.update(ade_by_horizon=ade_by_horizon(samples, w.future[:, :steps]), row=row.key, future_steps=steps,
+                checkpoint=str(fold_dir(args, row, scene)), checkpoint_id=checkpoint_id(fold_dir(args, row, scene)),
+                spec=asdict(spec), cell_seconds=round(time.time() - t0, 1))
+    return cell
+
+
+# -- the run ----------------------------------------------------------------------------------------------
+def load_cache(path: Path) -> dict:
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def save_cache(path: Path, cache: dict) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(cache, indent=1, sort_keys=True) + "\n")
+    tmp.replace(path)
+
+
+def cached(cache: dict, row: Row, scene: str, steps: int, args: argparse.Namespace) -> dict | None:
+    cell = cache.get(cell_key(row, scene, steps, args))
+    fold = fold_dir(args, row, scene)
+    if cell is None or args.force or not present(fold) or cell.get("checkpoint_id") != checkpoint_id(fold):
+        return None
+    return cell
+
+
+def evaluate_rows(args: argparse.Namespace, rows: list[Row], cache_path: Path) -> tuple[dict, dict[str, str]]:
+    """Fill the cache for every present (row, scene, horizon); returns the cache and the reasons rows are not run."""
+    cache = load_cache(cache_path)
+    missing: dict[str, str] = {}
+    todo = []
+    for row in rows:
+        absent = [s for s in args.scenes if not present(fold_dir(args, row, s))]
+        if absent:
+            hint = "" if args.train else " (train it with --train)"
+            missing[row.key] = f"no checkpoint in {Path(args.folds_root) / row.folds} for {', '.join(absent)}{hint}"
+            print(f"[skip] {row.label}: {missing[row.key]}", flush=True)
+        todo += [(row, s, t) for s in args.scenes if s not in absent for t in args.future_steps
+                 if cached(cache, row, s, t, args) is None]
+    bar = tqdm(todo, desc="cells", unit="cell")
+    model_key, fc = None, None
+    for row, scene, steps in bar:
+        bar.set_postfix_str(f"{row.key} {scene} 8→{steps}")
+        if model_key != (row.folds, scene):
+            model_key, fc = (row.folds, scene), load_model(fold_dir(args, row, scene))
+        cache[cell_key(row, scene, steps, args)] = run_cell(fc, row, scene, steps, args)
+        save_cache(cache_path, cache)
+    return cache, missing
+
+
+def main(argv: list[str] | None = None) -> int:
+    import accuracy_report  # scripts/accuracy_report.py, beside this file
+
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    t0 = time.time()
+    selected = [r for r in ROWS if r.key in args.rows]  # table order
+    model_rows = [r for r in selected if r.folds]
+    if any(r.key in BASELINE_KEYS for r in selected) and not model_rows:
+        model_rows = [BY_KEY["ours"]]  # CV / CV-S come from a model row's windows
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.train:
+        train_missing(args, model_rows)
+    cache, missing = evaluate_rows(args, model_rows, out / "accuracy.json")
+    report = accuracy_report.Report(args=args, rows=selected, model_rows=model_rows, cache=cache, missing=missing,
+                                    cell_key=cell_key, seconds=0.0, argv=sys.argv[1:] if argv is None else argv)
+    figures = accuracy_report.draw_figures(report, out, example_model=_example_model(args, selected))
+    report.seconds = time.time() - t0
+    text = accuracy_report.markdown(report, figures)
+    (out / "accuracy.md").write_text(text)
+    print(text)
+    return 0
+
+
+def _example_model(args: argparse.Namespace, selected: list[Row]):
+    """(loader, row) for the example-forecast figure: ours (full), when selected."""
+    row = BY_KEY["ours"]
+    if row not in selected:
+        return None
+    return (lambda scene: load_model(fold_dir(args, row, scene)) if present(fold_dir(args, row, scene)) else None,
+            row)
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data-dir", required=True, help="ETH/UCY root (<scene>/<split>/*.txt)")
+    p.add_argument("--folds-root", default="runs", help="folder holding the rows' fold folders")
+    p.add_argument("--rows", nargs="+", choices=list(BY_KEY), default=list(BY_KEY), help="rows by short key")
+    p.add_argument("--scenes", nargs="+", choices=list(SCENES), default=list(SCENES))
+    p.add_argument("--future-steps", type=int, nargs="+", choices=(12, 24), default=[12, 24])
+    p.add_argument("--max-windows", type=int, default=1000, help="evenly spaced test windows per scene (0: all)")
+    p.add_argument("--num-samples", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--train", action="store_true", help="train missing folds with each row's command first")
+    p.add_argument("--force", action="store_true", help="recompute the selected cells even when cached")
+    p.add_argument("--out-dir", default=str(RESULTS), help="where accuracy.json/.md and the PNGs go")
+    return p.parse_args(argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
