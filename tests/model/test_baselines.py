@@ -190,3 +190,12 @@ def test_cli_trains_and_reports_bad_inputs(codec_bundle, tmp_path, capsys):
     assert main(base + ["--codec-from", str(codec_bundle), "--epochs", "1", "--max-batches", "2",
                         "--d-model", "16", "--threads", "1"]) == 0
     assert isinstance(load_forecaster(tmp_path / "ar"), AutoregressiveForecaster)
+
+
+@pytest.mark.parametrize("name", ["dbc", "ar"])
+def test_short_histories_work(name, request):
+    fc = request.getfixturevalue(name)
+    hist = [h[-n:] for h, n in zip(_histories(3, 5, 1.0), (2, 3, 8))]
+    out = fc.forecast([SceneRequest(hist, 3, 2, 1.0, 5)])[0]
+    assert out.trajectories.shape == (3, 3, 8, 2) and np.isfinite(out.trajectories).all()
+    assert ((out.feasibility >= 0) & (out.feasibility <= 1)).all()
