@@ -19,7 +19,7 @@ from model.bits import bit2int
 from model.bundle import load_model
 from model.chunking import ChunkGeometry, decode_from, encode_search, start_frames
 from model.policy import history_features
-from model.sampler import SampleNoise, sample_bits
+from model.sampler import GuidancePlan, SampleNoise, sample_bits
 from model.scene import neighbor_context
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default"
@@ -155,7 +155,8 @@ class Forecaster:
         if self.reach is not None and bool((scale > 0).any()):
             guided = torch.nonzero(scale > 0).flatten()
             hook = self.reach.guidance_hook(self, [hists[i] for i in guided.tolist()])
-        bits = sample_bits(self.policy, cond, SampleNoise.cat(noises), scale, hook, guided)
+        plan = self.reach.plan if self.reach is not None else GuidancePlan()
+        bits = sample_bits(self.policy, cond, SampleNoise.cat(noises), scale, hook, guided, plan=plan)
         tokens = bit2int(bits).numpy()
         traj = decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo)
         feas = self.feasibility(hists, traj)

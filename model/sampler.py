@@ -4,9 +4,10 @@ All randomness is drawn up front, per request, from that request's own ``torch.G
 (``draw_noise``); the loop itself is deterministic given the noise. So a request's samples do not
 depend on which other requests share its batch.
 
-Guidance: ``grad_log_p(A, k) -> (B_g, tau, n_bits)`` is called on the guided rows. Following
-Algorithm 1, a provisional A'_k ~ N(mu, Sigma) is drawn, the gradient is taken there, and the mean
-becomes mu + s * Sigma_k * grad before the real draw.
+Guidance: ``grad_log_p(A, k) -> (B_g, tau, n_bits)`` is called on the guided rows, and the mean
+becomes mu + s * Sigma_k * grad before the real draw. Where the gradient is taken is a
+``GuidancePlan``: at a provisional A'_k ~ N(mu, Sigma) as in Algorithm 1 ("provisional"), or at the
+denoiser's clean estimate A_0-hat ("pred_x0"); on every step or only the last few.
 """
 
 from __future__ import annotations
@@ -40,14 +41,40 @@ class SampleNoise:
                            torch.cat([p.guide for p in parts], 1))
 
 
+GUIDE_POINTS = ("provisional", "pred_x0")
+
+
+@dataclass(frozen=True)
+class GuidancePlan:
+    """Where and on which reverse steps the guidance gradient is taken, and a gain on the scale.
+
+    point: "provisional" (Algorithm 1: at A'_k ~ N(mu, Sigma)) or "pred_x0" (at the denoiser's clean
+    estimate). last_steps: guide only steps k < last_steps (0: every step). The default is the paper's.
+    """
+
+    point: str = "provisional"
+    last_steps: int = 0
+    gain: float = 1.0
+
+    def __post_init__(self):
+        if self.point not in GUIDE_POINTS:
+            raise ValueError(f"guidance point must be one of {GUIDE_POINTS}, got {self.point!r}")
+        if self.last_steps < 0 or not self.gain > 0:
+            raise ValueError("guidance last_steps must be >= 0 and gain > 0")
+
+    def guides(self, k: int) -> bool:
+        return self.last_steps == 0 or k < self.last_steps
+
+
 @torch.no_grad()
 def sample_bits(policy: ActionPolicy, cond: torch.Tensor, noise: SampleNoise, scale: torch.Tensor | None = None,
                 guidance: GuidanceHook | None = None, guided_rows: torch.Tensor | None = None,
-                ddim_steps: int | None = None) -> torch.Tensor:
+                ddim_steps: int | None = None, plan: GuidancePlan = GuidancePlan()) -> torch.Tensor:
     """Sample analog bits ``(B, tau, n_bits)`` given history encodings ``cond (B, d)``.
 
     scale: (B,) guidance scale per row; guided_rows: indices of the rows the hook sees (its batch).
     ddim_steps: None for DDPM ancestral sampling over all K steps, else deterministic DDIM over that many.
+    plan: where and on which steps the guidance gradient is taken.
     """
     sched, pred = policy.schedule, policy.output_kind
     k_seq = list(range(sched.steps - 1, -1, -1))
@@ -62,11 +89,15 @@ def sample_bits(policy: ActionPolicy, cond: torch.Tensor, noise: SampleNoise, sc
         else:
             st = sched.ddim_step(out, k, k_seq[i + 1] if i + 1 < len(k_seq) else -1, a, pred)
         mean, std = st.mean, st.variance.sqrt()
-        if guidance is not None and guided_rows is not None and len(guided_rows) and st.variance > 0:
-            provisional = mean[guided_rows] + std * noise.guide[k, guided_rows]
+        if guidance is not None and guided_rows is not None and len(guided_rows) and st.variance > 0 \
+                and plan.guides(k):
+            if plan.point == "pred_x0":
+                at = st.pred_x0[guided_rows]
+            else:
+                at = mean[guided_rows] + std * noise.guide[k, guided_rows]
             with torch.enable_grad():
-                grad = guidance(provisional, k)
+                grad = guidance(at, k)
             mean = mean.clone()
-            mean[guided_rows] += scale[guided_rows, None, None] * st.variance * grad
+            mean[guided_rows] += plan.gain * scale[guided_rows, None, None] * st.variance * grad
         a = mean + std * noise.steps[k] if ddim_steps is None else mean
     return a

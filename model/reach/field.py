@@ -17,38 +17,69 @@ import torch
 _OUTSIDE_SLOPE = 1.0
 
 
+def _corner_setup(sizes, index: torch.Tensor, coords: torch.Tensor):
+    """Linear indices of the 16 corners (N, 16), per-axis weights (4 x (N, 2)) and d(weight)/d(coord)."""
+    n = coords.shape[0]
+    lin = index.long().view(n, 1)
+    weights, slopes = [], []
+    for d in range(4):
+        c = coords[:, d]
+        if d < 3:
+            inside = (c >= 0.0) & (c <= sizes[d] - 1.0)  # clamped coordinates have zero gradient
+            c = c.clamp(0.0, sizes[d] - 1.0)
+            i0 = c.floor().clamp(max=sizes[d] - 2).long()
+        else:
+            c = torch.remainder(c, float(sizes[d]))
+            inside = torch.ones_like(c, dtype=torch.bool)
+            i0 = c.floor().long().clamp(max=sizes[d] - 1)
+        w = c - i0.to(c.dtype)
+        i = torch.stack([i0, i0 + 1], 1)
+        if d == 3:
+            i = i % sizes[3]
+        lin = (lin.unsqueeze(2) * sizes[d] + i.unsqueeze(1)).reshape(n, -1)
+        weights.append(torch.stack([1.0 - w, w], 1))
+        slopes.append(inside.to(c.dtype))
+    return lin, weights, slopes
+
+
+class _Multilinear4d(torch.autograd.Function):
+    """Value and coordinate gradient in one pass: the corners are contracted axis by axis (last
+    first), and the gradient along each axis is the difference of the two faces, contracted with the
+    weights of the axes before it. Backward is one multiply; autograd would keep ~30 intermediates."""
+
+    @staticmethod
+    def forward(ctx, flat: torch.Tensor, index: torch.Tensor, coords: torch.Tensor, sizes: tuple) -> torch.Tensor:
+        lin, (w0, w1, w2, w3), slopes = _corner_setup(sizes, index, coords)
+        n = coords.shape[0]
+        c4 = flat[lin].view(n, 2, 2, 2, 2)  # axes (i0, i1, i2, i3)
+        c3 = (c4 * w3.view(n, 1, 1, 1, 2)).sum(-1)  # (n, 2, 2, 2): axis 3 contracted
+        c2 = (c3 * w2.view(n, 1, 1, 2)).sum(-1)
+        c1 = (c2 * w1.view(n, 1, 2)).sum(-1)
+        value = (c1 * w0).sum(-1)
+        if ctx.needs_input_grad[2]:
+            a01 = w0.view(n, 2, 1) * w1.view(n, 1, 2)  # weights of axes 0 and 1, (n, 2, 2)
+            g0 = c1[:, 1] - c1[:, 0]
+            g1 = ((c2[:, :, 1] - c2[:, :, 0]) * w0).sum(-1)
+            g2 = ((c3[..., 1] - c3[..., 0]) * a01).sum((-1, -2))
+            g3 = (((c4[..., 1] - c4[..., 0]) * w2.view(n, 1, 1, 2)).sum(-1) * a01).sum((-1, -2))
+            grad = torch.stack([g0, g1, g2, g3], 1) * torch.stack(slopes, 1)
+            ctx.save_for_backward(grad)
+        return value
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        (grad,) = ctx.saved_tensors
+        return None, None, grad_out.unsqueeze(1) * grad, None
+
+
 def multilinear_4d(grid: torch.Tensor, index: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     """Multilinear interpolation in stacked 4-D grids, last axis periodic.
 
     grid (G, n1, n2, n3, n4), index (N,) long into G, coords (N, 4) fractional indices (clamped into
-    [0, n-1] on the first three axes, wrapped on the last) -> (N,). Differentiable in coords.
+    [0, n-1] on the first three axes, wrapped on the last) -> (N,). Differentiable in coords (not in
+    grid): guidance pays for this lookup on every guided step, so value and gradient share one pass.
     """
-    sizes = grid.shape[1:]
-    flat = grid.reshape(-1)
-    lo, w = [], []
-    for d in range(4):
-        c = coords[:, d]
-        if d < 3:
-            c = c.clamp(0.0, sizes[d] - 1.0)
-            i0 = c.detach().floor().clamp(max=sizes[d] - 2).long()
-        else:
-            c = torch.remainder(c, float(sizes[d]))
-            i0 = c.detach().floor().long().clamp(max=sizes[d] - 1)
-        lo.append(i0)
-        w.append(c - i0.to(c.dtype))
-    out = coords.new_zeros(coords.shape[0])
-    for corner in range(16):
-        bits = [(corner >> d) & 1 for d in range(4)]
-        lin = index.long()
-        weight = torch.ones_like(out)
-        for d in range(4):
-            i = lo[d] + bits[d]
-            if d == 3:
-                i = i % sizes[3]
-            lin = lin * sizes[d] + i
-            weight = weight * (w[d] if bits[d] else 1.0 - w[d])
-        out = out + weight * flat[lin]
-    return out
+    return _Multilinear4d.apply(grid.reshape(-1), index, coords, tuple(grid.shape[1:]))
 
 
 def to_target_frame(states: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
@@ -143,6 +174,6 @@ class ReachField:
         b0 = f.detach().floor().clamp(max=self.n_v0 - 2).long()
         wb = f - b0.to(f.dtype)
         base = (set_index * self.n_v0 + b0) * self.slices + slice_index
-        v_lo = multilinear_4d(self._flat, base, coords)
-        v_hi = multilinear_4d(self._flat, base + self.slices, coords)
+        v = multilinear_4d(self._flat, torch.cat([base, base + self.slices]), coords.repeat(2, 1))
+        v_lo, v_hi = v.chunk(2)
         return (1.0 - wb) * v_lo + wb * v_hi, excess

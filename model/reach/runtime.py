@@ -15,8 +15,7 @@ from model.chunking import decode_soft, start_frames
 from model.config import ReachConfig
 from model.reach.field import ReachField
 from model.reach.guidance import feasibility_hard, make_guidance, select_sets
-
-BIT_TEMPERATURE = 0.5  # soft relaxation of bits -> code probabilities during guidance
+from model.sampler import GuidancePlan
 
 
 def pad_histories(histories: list[np.ndarray], keep: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -33,6 +32,8 @@ def pad_histories(histories: list[np.ndarray], keep: int) -> tuple[torch.Tensor,
 
 class ReachRuntime:
     def __init__(self, field: ReachField, cfg: ReachConfig, chunk_steps: int, history_keep: int = 8):
+        if cfg.soft_decode not in ("table", "code_vector"):
+            raise ValueError(f"reach config: soft_decode must be 'table' or 'code_vector', got {cfg.soft_decode!r}")
         self.field, self.cfg, self.chunk_steps = field, cfg, chunk_steps
         self.history_keep = max(history_keep, chunk_steps + 1)  # a transition needs C states + 1 point
 
@@ -43,6 +44,11 @@ class ReachRuntime:
         if abs(field.dt - dt) > 1e-6:
             raise ValueError(f"reachable sets were built for dt={field.dt}, the model uses dt={dt}")
         return cls(field, cfg, chunk_steps)
+
+    @property
+    def plan(self) -> GuidancePlan:
+        """Where and when the sampler takes the guidance gradient (from the bundle's reach config)."""
+        return GuidancePlan(self.cfg.guide_point, self.cfg.guide_last_steps, self.cfg.guide_gain)
 
     def describe(self) -> list[dict[str, float]]:
         return self.field.describe()
@@ -62,12 +68,24 @@ class ReachRuntime:
         hist, lengths, sets = self._history(histories)
         frame = start_frames(histories, forecaster.geo)
         codec = forecaster.codec
-        codebook = codec.code_vectors().detach()
+        temperature = self.cfg.bit_temperature
+        if self.cfg.soft_decode == "table":
+            # E_p[decoder(code)]: one matmul with the decoded chunk table; equals the hard decoding
+            # exactly once the code probabilities are one-hot.
+            table = torch.as_tensor(forecaster.table, dtype=torch.float32).flatten(1)  # (n_codes, C * 2)
+
+            def relative_chunks(probs: torch.Tensor) -> torch.Tensor:
+                return (probs @ table).unflatten(-1, (self.chunk_steps, 2))
+        else:
+            # decoder(E_p[code vector]): the relaxation as the paper describes it.
+            codebook = codec.code_vectors().detach()
+
+            def relative_chunks(probs: torch.Tensor) -> torch.Tensor:
+                return codec.decode_vectors(probs @ codebook)
 
         def decode_bits(bits: torch.Tensor) -> torch.Tensor:
-            # bits -> code probabilities -> expected code vector -> decoder -> chained world points
-            probs = code_log_probs(bits, BIT_TEMPERATURE).exp()
-            rel = codec.decode_vectors(probs @ codebook)
-            return decode_soft(frame, rel, forecaster.geo)
+            # bits -> code probabilities -> expected chunk -> chained world points
+            probs = code_log_probs(bits, temperature).exp()
+            return decode_soft(frame, relative_chunks(probs), forecaster.geo)
 
         return make_guidance(self.field, decode_bits, hist, sets, 1.0, self.chunk_steps, self.cfg.softness, lengths)

@@ -1,9 +1,13 @@
 """Reachability guidance through the whole Forecaster: tiny real model, small real reachable sets."""
 
+import dataclasses
+
 import numpy as np
 import pytest
+import torch
 
 from model.forecaster import Forecaster, SceneRequest
+from model.sampler import GuidancePlan, SampleNoise, sample_bits
 
 
 @pytest.fixture(scope="module")
@@ -24,12 +28,22 @@ def test_model_info_lists_the_reachable_sets(fc):
     assert info["default_guidance_scale"] == 1.0
 
 
-def test_guidance_raises_feasibility_from_an_infeasible_start(fc):
+PAPER_PLAN = {"guide_point": "provisional", "guide_last_steps": 0, "guide_gain": 1.0, "soft_decode": "code_vector",
+              "bit_temperature": 0.5}
+
+
+@pytest.mark.parametrize(("plan", "scale"), [({}, 1.0), (PAPER_PLAN, 50.0)], ids=["default-plan", "paper-plan"])
+def test_guidance_raises_feasibility_from_an_infeasible_start(fc, plan, scale):
     # A fast, abrupt start: the agent walked at 1.9 m/s, so the unguided samples (whose chunks scale
     # with the entry speed) often leave the reachable sets; guidance must pull them back in.
-    hist = _histories(6, seed=0, speed=1.9)
-    unguided = fc.forecast([SceneRequest(hist, 16, 3, 0.0, 7)])[0]
-    guided = fc.forecast([SceneRequest(hist, 16, 3, 50.0, 7)])[0]
+    saved = fc.reach.cfg
+    fc.reach.cfg = dataclasses.replace(saved, **plan)
+    try:
+        hist = _histories(6, seed=0, speed=1.9)
+        unguided = fc.forecast([SceneRequest(hist, 16, 3, 0.0, 7)])[0]
+        guided = fc.forecast([SceneRequest(hist, 16, 3, scale, 7)])[0]
+    finally:
+        fc.reach.cfg = saved
     assert unguided.feasibility.mean() < 1.0
     assert guided.feasibility.mean() > unguided.feasibility.mean()
     for i, h in enumerate(hist):  # guided trajectories are still exactly the decode of their tokens
@@ -43,3 +57,30 @@ def test_guided_results_do_not_depend_on_the_batch(fc):
     together = fc.forecast([b, a])[1]
     np.testing.assert_array_equal(alone.tokens, together.tokens)
     np.testing.assert_array_equal(alone.feasibility, together.feasibility)
+
+
+@pytest.mark.parametrize("point", ["provisional", "pred_x0"])
+def test_plan_guides_only_the_last_steps_at_its_point(fc, point):
+    policy = fc.policy
+    rows, tau, n_bits = 3, 2, policy.cfg.n_bits
+    cond = policy.encode_history(torch.zeros(rows, policy.cfg.obs_steps, 5 + policy.cfg.context_dim))
+    noise = SampleNoise.draw(torch.Generator().manual_seed(0), rows, tau, n_bits, policy.cfg.diffusion_steps)
+    seen = []
+
+    def hook(a, k):  # records where it was called; pushes every bit up
+        seen.append((k, float(a.abs().max())))
+        return torch.ones_like(a)
+
+    plan = GuidancePlan(point, last_steps=3, gain=2.0)
+    scale = torch.ones(rows)
+    guided = sample_bits(policy, cond, noise, scale, hook, torch.arange(rows), plan=plan)
+    assert [k for k, _ in seen] == [2, 1]  # k = 0 has no variance, so it is never guided
+    if point == "pred_x0":  # the clean estimate is clipped to the bit range
+        assert all(m <= 1.0 for _, m in seen)
+    unguided = sample_bits(policy, cond, noise)
+    assert guided.mean() > unguided.mean()
+
+
+def test_plan_rejects_unknown_points():
+    with pytest.raises(ValueError, match="guidance point"):
+        GuidancePlan("somewhere")
