@@ -100,7 +100,7 @@ class ReachConfig:
     # Guidance plan (model.sampler.GuidancePlan). The paper's Algorithm 1 is ("provisional", 0, 1.0);
     # these defaults were measured better on ETH/UCY (scripts/results/reachability.md).
     guide_point: str = "pred_x0"  # gradient at the clean estimate, or Algorithm 1's "provisional" A'_k
-    guide_last_steps: int = 4  # guide only the last n reverse steps (0: every step)
+    guide_last_steps: int = 5  # guide only the last n reverse steps (0: every step)
     guide_gain: float = 90.0  # multiplies the requested guidance scale (scale 1 = this strength)
     bit_temperature: float = 0.25  # soft relaxation bits -> code probabilities inside the guidance
     soft_decode: str = "table"  # "table": E[decoded chunk]; "code_vector": decoder(E[code vector]) (paper)

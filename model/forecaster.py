@@ -72,6 +72,7 @@ class Forecaster:
         self.reach = reach
         self.encode_beam = int(loaded.manifest.get("encode_beam", 1))
         self.context_source = loaded.manifest.get("context_source", "neighbors")
+        self.ddim_steps: int | None = None  # None: DDPM over all K steps (the paper); else DDIM with this many
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> Forecaster:
@@ -142,7 +143,7 @@ class Forecaster:
         hists, feats, noises, scales, counts = [], [], [], [], []
         for req in reqs:
             f = self._features(req.histories, self._contexts(req))
-            feats.append(f.repeat_interleave(req.num_samples, 0))
+            feats.append(f)
             rows = len(req.histories) * req.num_samples
             gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
             noises.append(SampleNoise.draw(gen, rows, tau, pc.n_bits, pc.diffusion_steps))
@@ -150,13 +151,15 @@ class Forecaster:
             hists.extend(h for h in req.histories for _ in range(req.num_samples))
             counts.append((len(req.histories), req.num_samples))
         scale = torch.cat(scales)
-        cond = self.policy.encode_history(torch.cat(feats))
+        # One history encoding per agent, shared by its samples.
+        per_agent = torch.cat([torch.full((a,), s) for a, s in counts])
+        cond = self.policy.encode_history(torch.cat(feats)).repeat_interleave(per_agent, 0)
         hook, guided = None, None
         if self.reach is not None and bool((scale > 0).any()):
             guided = torch.nonzero(scale > 0).flatten()
             hook = self.reach.guidance_hook(self, [hists[i] for i in guided.tolist()])
         plan = self.reach.plan if self.reach is not None else GuidancePlan()
-        bits = sample_bits(self.policy, cond, SampleNoise.cat(noises), scale, hook, guided, plan=plan)
+        bits = sample_bits(self.policy, cond, SampleNoise.cat(noises), scale, hook, guided, self.ddim_steps, plan)
         tokens = bit2int(bits).numpy()
         traj = decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo)
         feas = self.feasibility(hists, traj)
