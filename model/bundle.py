@@ -85,11 +85,13 @@ def load_model(path: str | Path) -> LoadedModel:
 
 
 def add_reach(path: str | Path, reach_cfg: ReachConfig, cache: dict[str, Any],
-              default_guidance_scale: float | None = None) -> Path:
+              default_guidance_scale: float | None = None, ddim_steps: int | None = None) -> Path:
     """Rewrite a bundle with reachable sets ``cache`` (the dict of ``reach.solver.build_cache``)."""
     m = load_model(path)
     info = {k: v for k, v in m.manifest.items() if k not in ("configs", "files", "format_version", "normalizer")}
     if default_guidance_scale is not None:
         info["default_guidance_scale"] = float(default_guidance_scale)
+    if ddim_steps is not None:  # 0: DDPM over all K steps
+        info["ddim_steps"] = int(ddim_steps)
     tensors = {k: torch.as_tensor(v) for k, v in cache.items()}
     return save_model(path, m.data_cfg, m.codec, m.policy, info, reach=(reach_cfg, tensors))

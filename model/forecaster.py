@@ -17,6 +17,7 @@ import torch
 
 from model.bits import bit2int
 from model.bundle import load_model
+from model.checkpoint import CheckpointError
 from model.chunking import ChunkGeometry, decode_from, encode_search, start_frames
 from model.policy import history_features
 from model.sampler import GuidancePlan, SampleNoise, sample_bits
@@ -72,7 +73,12 @@ class Forecaster:
         self.reach = reach
         self.encode_beam = int(loaded.manifest.get("encode_beam", 1))
         self.context_source = loaded.manifest.get("context_source", "neighbors")
-        self.ddim_steps: int | None = None  # None: DDPM over all K steps (the paper); else DDIM with this many
+        # None: DDPM over all K steps (the paper); else DDIM with this many (the bundle's "ddim_steps"; 0 = DDPM).
+        ddim = loaded.manifest.get("ddim_steps", 0)
+        if not isinstance(ddim, int) or not 0 <= ddim <= self.policy.cfg.diffusion_steps:
+            raise CheckpointError(f"checkpoint {loaded.path}: ddim_steps must be an integer in "
+                                  f"[0, {self.policy.cfg.diffusion_steps}], got {ddim!r}")
+        self.ddim_steps: int | None = ddim or None
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> Forecaster:

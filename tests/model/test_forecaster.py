@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from model.data.synthetic import synthetic_recordings
-from model.forecaster import EncodeItem, SceneRequest
+from model.forecaster import EncodeItem, Forecaster, SceneRequest
 
 
 def _scene(seed, agents=3, length=8):
@@ -65,3 +65,28 @@ def test_bad_requests_raise_value_errors(tiny_forecaster):
         fc.decode([np.zeros((3, 2))], [np.array([fc.codec.cfg.codebook_size])])
     with pytest.raises(ValueError):
         fc.encode([EncodeItem(np.zeros((3, 2)), np.zeros((5, 2)))])
+
+
+def test_bundle_sampler_default_is_read_and_checked(tiny_checkpoint, tmp_path):
+    import json
+    import shutil
+
+    from model.checkpoint import CheckpointError
+
+    ddpm = Forecaster.load(tiny_checkpoint)
+    assert ddpm.ddim_steps is None
+    copy = tmp_path / "ddim"
+    shutil.copytree(tiny_checkpoint, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["ddim_steps"] = 3
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    ddim = Forecaster.load(copy)
+    assert ddim.ddim_steps == 3
+    hist = [np.cumsum(np.full((8, 2), 0.4), 0)]
+    req = SceneRequest(hist, 6, 2, 0.0, 5)
+    ddpm.ddim_steps = 3  # the attribute and the bundle field select the same sampler
+    np.testing.assert_array_equal(ddim.forecast([req])[0].tokens, ddpm.forecast([req])[0].tokens)
+    manifest["ddim_steps"] = 99
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="ddim_steps"):
+        Forecaster.load(copy)
