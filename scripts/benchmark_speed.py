@@ -110,8 +110,15 @@ def time_calls(fc, req_of, rounds: int, warmup: int) -> list[float]:
 
 
 def count_flops(fc, req) -> int:
-    with FlopCounterMode(display=False) as counter:
-        fc.forecast([req])
+    # The fused inference path of nn.TransformerEncoderLayer is invisible to FlopCounterMode (it counts
+    # about 7% of the real work); count on the unfused path, which computes the same products.
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        with FlopCounterMode(display=False) as counter:
+            fc.forecast([req])
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fastpath)
     return int(counter.get_total_flops())
 
 
@@ -203,20 +210,23 @@ def load_accuracy(path: str | None) -> dict:
     return {r["model"]: {"ade": r.get("ade"), "fde": r.get("fde")} for r in rows}
 
 
-def targets(rows: list[dict], matmul_ref: float) -> list[dict]:
-    def find(agents):
-        return next((r for r in rows if r["agents"] == agents and r["guided"] and r["sampler"] == "ddpm"), None)
-    one, many = find(1), find(64)
+def targets(rows: list[dict], matmul_ref: float, default_sampler: str = "ddpm") -> list[dict]:
+    """The issue's speed targets, for each sampler (the bundle's default one is marked)."""
     out = []
-    if one:
-        out.append({"target": "1 agent x 20 guided p50 <= 25 ms", "value": f"{one['p50_ms']:.1f} ms",
-                    "met": one["p50_ms"] <= TARGETS["latency_1_ms"]})
-    if many:
-        pct = 100 * many["achieved_gflops"] / matmul_ref
-        out.append({"target": ">= 200 agent-forecasts/s at 64 agents guided",
-                    "value": f"{many['agent_forecasts_per_s']:.0f}/s", "met": many["agent_forecasts_per_s"] >= 200})
-        out.append({"target": "achieved FLOP/s >= 30% of matmul at 64 agents guided",
-                    "value": f"{pct:.1f}%", "met": pct >= TARGETS["matmul_pct_64"]})
+    for sampler in ("ddpm", "ddim"):
+        def find(agents, sampler=sampler):
+            return next((r for r in rows if r["agents"] == agents and r["guided"] and r["sampler"] == sampler), None)
+        one, many = find(1), find(64)
+        name = f"{sampler.upper()}{' (default)' if default_sampler.startswith(sampler) else ''}"
+        if one:
+            out.append({"target": f"{name}: 1 agent x 20 guided p50 <= 25 ms", "value": f"{one['p50_ms']:.1f} ms",
+                        "met": one["p50_ms"] <= TARGETS["latency_1_ms"]})
+        if many:
+            pct = 100 * many["achieved_gflops"] / matmul_ref
+            out.append({"target": f"{name}: >= 200 agent-forecasts/s at 64 agents guided",
+                        "value": f"{many['agent_forecasts_per_s']:.0f}/s", "met": many["agent_forecasts_per_s"] >= 200})
+            out.append({"target": f"{name}: achieved FLOP/s >= 30% of matmul at 64 agents guided",
+                        "value": f"{pct:.1f}%", "met": pct >= TARGETS["matmul_pct_64"]})
     return out
 
 
@@ -272,7 +282,7 @@ def write_md(res: dict, path: Path) -> None:
              f"Machine: {m['machine']}; Python {m['python']}, torch {m['torch']}, {m['threads']} threads. "
              f"Load average (1/5/15 min) at the start {m['load_start']}, at the end {m['load_end']}. "
              f"Model source `{m['source']}` ({m['commit']}); checkpoint `{m['checkpoint']}`. "
-             f"Run time {m['seconds']} s.",
+             f"Run time {m['seconds']} s. The bundle samples with {res.get('default_sampler', 'ddpm')} by default.",
              "", "In-process `Forecaster.forecast`, one request per call, 20 samples, 3 tokens (12 steps). FLOPs: "
              "FlopCounterMode (matmul-like ops only, guidance backward included), one call per workload apart from "
              "the timing; achieved = FLOPs / p50.", "", "## fp32 matmul reference", "",
@@ -327,7 +337,9 @@ def summary(r: dict) -> str:
 def benchmark(args, mod) -> dict:
     fc = mod.Forecaster.load(args.checkpoint)
     scale = fc.info["default_guidance_scale"]
-    res = {"matmul": matmul_gflops(args.threads), "workloads": [], "skipped": [], "profiles": {}}
+    ddim = getattr(fc, "ddim_steps", None)  # the bundle's own sampler, before the rows switch it
+    res = {"matmul": matmul_gflops(args.threads), "workloads": [], "skipped": [], "profiles": {},
+           "default_sampler": f"ddim-{ddim}" if ddim else "ddpm"}
     for agents in args.agents:
         rounds = args.rounds if agents <= 8 else min(args.rounds, args.rounds_large)
         for sampler in ("ddpm", "ddim"):
@@ -347,7 +359,7 @@ def benchmark(args, mod) -> dict:
                            for a, c in ((64, 2), (1, 10))}
     accuracy = load_accuracy(args.accuracy_json)
     res["models"] = extra_models(mod, args.models, min(args.rounds, args.rounds_large), accuracy)
-    res["targets"] = targets(res["workloads"], max(r["gflops"] for r in res["matmul"]))
+    res["targets"] = targets(res["workloads"], max(r["gflops"] for r in res["matmul"]), res["default_sampler"])
     return res
 
 
