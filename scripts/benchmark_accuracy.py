@@ -42,6 +42,7 @@ _MLP = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds/{scene} {fold
         "--data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --denoiser mlp --policy-epochs 8 "
         "--max-batches 300 --beam 1 --threads 2 --quiet && reachcast brs --checkpoint {fold}.tmp --copy-from "
         "model/weights/default --default-guidance-scale 1.0 && mv {fold}.tmp {fold}")
+_D64 = _MLP.replace("--denoiser mlp", "--d-model 64")
 _BASELINE = ("reachcast train-baseline --kind {kind} --codec-from {root}/folds/{scene} --data-dir {data} "
              "--scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads 2 --quiet")
 
@@ -54,6 +55,7 @@ class Row:
     scale: float = 0.0  # guidance scale at sampling time
     train: str = ""  # shell template that trains a missing fold (see the placeholders above)
     curve: bool = False  # drawn in the ADE-vs-horizon figure
+    ddim_steps: int = 0  # our sampler: 0 for DDPM over all K steps (the paper), else DDIM with this many
 
 
 ROWS = (
@@ -66,6 +68,9 @@ ROWS = (
     Row("mlp", "ours, MLP denoiser", "folds_mlp", 1.0, _MLP),
     Row("ours_ng", "ours, no guidance", "folds", 0.0, _OURS, curve=True),
     Row("plainvq", "ours, plain VQ-VAE", "folds_plainvq", 1.0, _OURS + " --plain-vq"),
+    Row("d64", "ours, d_model 64", "folds_d64", 1.0, _D64),
+    Row("ours_ng_ddim", "ours, no guidance, DDIM-5", "folds", 0.0, _OURS, ddim_steps=5),
+    Row("ours_ddim", "ours (full), DDIM-5 (shipped sampler)", "folds", 1.0, _OURS, ddim_steps=5),
     Row("ours", "ours (full)", "folds", 1.0, _OURS, curve=True),
 )
 BY_KEY = {r.key: r for r in ROWS}
@@ -153,6 +158,8 @@ def baseline_extras(fc, w, spec: EvalSpec) -> dict:
 
 def run_cell(fc, row: Row, scene: str, steps: int, args: argparse.Namespace) -> dict:
     t0 = time.time()
+    if hasattr(fc, "ddim_steps"):  # our Forecaster; rows sharing a fold share the loaded model
+        fc.ddim_steps = row.ddim_steps or None
     spec = EvalSpec(future_steps=steps, num_samples=args.num_samples, seed=args.seed, guidance_scale=row.scale,
                     max_windows=args.max_windows)
     w = test_windows(fc, args.data_dir, scene, spec)
