@@ -21,6 +21,8 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--guidance-scale", type=float, default=None, help="default: the checkpoint's")
     p.add_argument("--max-windows", type=int, default=0, help="evenly spaced subset per scene (0: all)")
+    p.add_argument("--ddim-steps", type=int, default=None,
+                   help="sampler: DDIM with this many steps, 0 for DDPM over all K steps (default: the checkpoint's)")
     p.add_argument("--out", help="write the metrics as JSON here")
     p.set_defaults(func=run_eval)
 
@@ -44,9 +46,13 @@ def _table(rows: list[dict]) -> str:
 def run_eval(args: argparse.Namespace) -> int:
     from model.data.splits import SCENES
     from model.evaluate import EvalSpec, average, evaluate_scene
-    from model.forecaster import Forecaster
+    from model.loading import load_forecaster
 
-    fc = Forecaster.load(args.checkpoint)
+    fc = load_forecaster(args.checkpoint)  # ours or a baseline's
+    if args.ddim_steps is not None:
+        if not hasattr(fc, "ddim_steps"):
+            raise ValueError("--ddim-steps applies to reachcast checkpoints only")
+        fc.ddim_steps = args.ddim_steps or None
     spec = EvalSpec(future_steps=args.future_steps, num_samples=args.num_samples, seed=args.seed,
                     guidance_scale=args.guidance_scale, max_windows=args.max_windows)
     scenes = SCENES if args.scene == "all" else (args.scene,)

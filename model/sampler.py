@@ -79,6 +79,8 @@ def sample_bits(policy: ActionPolicy, cond: torch.Tensor, noise: SampleNoise, sc
     sched, pred = policy.schedule, policy.output_kind
     k_seq = list(range(sched.steps - 1, -1, -1))
     if ddim_steps is not None:
+        if not 1 <= ddim_steps <= sched.steps:
+            raise ValueError(f"ddim_steps must be in [1, {sched.steps}], got {ddim_steps}")
         k_seq = torch.linspace(sched.steps - 1, 0, ddim_steps).round().long().unique_consecutive().tolist()
     a = noise.init.clone()
     for i, k in enumerate(k_seq):
