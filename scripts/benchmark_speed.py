@@ -3,7 +3,7 @@
 Workloads: 1, 8, 64 and 256 agents x 20 samples, 3 tokens (12 steps), guided (the checkpoint's
 ``default_guidance_scale``) and unguided (0), DDPM (all K steps) and DDIM (``fc.ddim_steps = 5``).
 Histories are synthetic walkers (8 points, 0.5-1.5 m/s, slowly turning, seeded). After a warm-up,
-``--rounds`` timed calls (``--rounds-large`` for 64 and 256 agents) give p50/p90 latency,
+``--rounds`` timed calls (``--rounds-large`` for 64 and 256 agents) give p50/p99 latency,
 agent-forecasts/s (agents / p50) and samples/s. One more call per workload, apart from the timing,
 runs under ``torch.utils.flop_counter.FlopCounterMode`` (matmul-like ops only: mm, bmm, addmm,
 attention; the guidance backward included), giving GFLOP per forecast and achieved GFLOP/s at p50,
@@ -25,7 +25,7 @@ an older commit; DDIM rows are skipped where its Forecaster has no ``ddim_steps`
     python scripts/benchmark_speed.py --compare /tmp/before.json /tmp/after.json
 
 The first writes only its JSON (``--md`` to also write a markdown file), the second writes speed.md,
-the third appends (or replaces) a "Before/after" section in speed.md: p50/p90 and their after/before ratios.
+the third appends (or replaces) a "Before/after" section in speed.md: p50/p99 and their after/before ratios.
 
 Accuracy against speed: ``--models NAME=DIR ...`` times 64 agents x 20 (guided and unguided, DDPM) for
 each extra checkpoint, with its policy's parameter count; ``--accuracy-json PATH`` (rows
@@ -149,11 +149,11 @@ def run_workload(fc, mod, agents: int, guided: bool, sampler: str, rounds: int, 
     req_of = lambda r: mod.SceneRequest(hist, SAMPLES, TOKENS, s, r)  # noqa: E731
     times = time_calls(fc, req_of, rounds, warmup=2 if agents <= 8 else 1)
     flops = count_flops(fc, req_of(0))
-    p50, p90 = float(np.percentile(times, 50)), float(np.percentile(times, 90))
+    p50, p99 = float(np.percentile(times, 50)), float(np.percentile(times, 99))
     set_sampler(fc, "ddpm")
     return {"agents": agents, "samples": SAMPLES, "tokens": TOKENS, "guided": guided, "scale": s,
             "sampler": sampler, "steps": DDIM_STEPS if sampler == "ddim" else fc.info["diffusion_steps"],
-            "rounds": rounds, "p50_ms": p50, "p90_ms": p90, "agent_forecasts_per_s": agents / (p50 / 1000),
+            "rounds": rounds, "p50_ms": p50, "p99_ms": p99, "agent_forecasts_per_s": agents / (p50 / 1000),
             "samples_per_s": agents * SAMPLES / (p50 / 1000), "gflop_per_forecast": flops / 1e9,
             "achieved_gflops": flops / 1e9 / (p50 / 1000), "times_ms": times}
 
@@ -194,7 +194,7 @@ def extra_models(mod, specs: list[str], rounds: int, accuracy: dict) -> list[dic
             if guided and not scale > 0:
                 continue  # no reachable sets (or no default scale): no guided row
             w = run_workload(fc, mod, 64, guided, "ddpm", rounds, scale)
-            row["guided" if guided else "unguided"] = {k: w[k] for k in ("scale", "p50_ms", "p90_ms",
+            row["guided" if guided else "unguided"] = {k: w[k] for k in ("scale", "p50_ms", "p99_ms",
                                                                         "agent_forecasts_per_s")}
         out.append(row)
         times = ", ".join(f"{g} p50 {row[g]['p50_ms']:.1f} ms" for g in ("unguided", "guided") if g in row)
@@ -239,15 +239,29 @@ def f1(x) -> str:
 
 
 def workload_table(rows: list[dict], ref: float, den: float) -> list[str]:
-    out = ["| agents | guided | sampler (steps) | rounds | p50 ms | p90 ms | agent-forecasts/s | samples/s "
+    out = ["| agents | guided | sampler (steps) | rounds | p50 ms | p99 ms | agent-forecasts/s | samples/s "
            "| GFLOP/forecast | achieved GFLOP/s | % of best matmul | % of denoiser-shape matmul |",
            "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         g = f"yes (s={r['scale']:g})" if r["guided"] else "no"
         out.append(f"| {r['agents']} | {g} | {r['sampler']} ({r['steps']}) | {r['rounds']} | {f1(r['p50_ms'])} "
-                   f"| {f1(r['p90_ms'])} | {r['agent_forecasts_per_s']:.0f} | {r['samples_per_s']:.0f} "
+                   f"| {f1(r['p99_ms'])} | {r['agent_forecasts_per_s']:.0f} | {r['samples_per_s']:.0f} "
                    f"| {r['gflop_per_forecast']:.3f} | {f1(r['achieved_gflops'])} "
                    f"| {100 * r['achieved_gflops'] / ref:.1f}% | {100 * r['achieved_gflops'] / den:.1f}% |")
+    return out
+
+
+def ratio_table(rows: list[dict]) -> list[str]:
+    """Guided / unguided p50 for each (agents, sampler) measured both ways."""
+    out = ["| agents | sampler | unguided p50 ms | guided p50 ms | guided / unguided |", "|---:|---|---:|---:|---:|"]
+    for r in rows:
+        if not r["guided"]:
+            continue
+        u = next((x for x in rows if not x["guided"] and x["agents"] == r["agents"] and x["sampler"] == r["sampler"]),
+                 None)
+        if u:
+            out.append(f"| {r['agents']} | {r['sampler']} | {f1(u['p50_ms'])} | {f1(r['p50_ms'])} "
+                       f"| {r['p50_ms'] / u['p50_ms']:.2f} |")
     return out
 
 
@@ -287,7 +301,8 @@ def write_md(res: dict, path: Path) -> None:
              "FlopCounterMode (matmul-like ops only, guidance backward included), one call per workload apart from "
              "the timing; achieved = FLOPs / p50.", "", "## fp32 matmul reference", "",
              "| shape | GFLOP/s |", "|---|---:|", *[f"| {r['shape']} | {r['gflops']:.1f} |" for r in res["matmul"]],
-             "", "## Workloads", "", *workload_table(res["workloads"], ref, den), "", "## Targets", "",
+             "", "## Workloads", "", *workload_table(res["workloads"], ref, den), "",
+             "## Guided / unguided wall time", "", *ratio_table(res["workloads"]), "", "## Targets", "",
              "| target | value | met |", "|---|---:|---|",
              *[f"| {t['target']} | {t['value']} | {'met' if t['met'] else 'missed'} |" for t in res["targets"]]]
     if res["skipped"]:
@@ -309,18 +324,18 @@ def compare(before_path: str, after_path: str, md: Path) -> None:
     lines = ["## Before/after", "", f"Before: `{before['meta']['source']}` ({before['meta']['commit']}, load "
              f"{before['meta']['load_start']}); after: `{after['meta']['source']}` ({after['meta']['commit']}, load "
              f"{after['meta']['load_start']}). Ratio = after / before (below 1: faster).", "",
-             "| agents | guided | sampler | before p50 ms | after p50 ms | p50 ratio | before p90 ms | after p90 ms "
-             "| p90 ratio | before agent-fc/s | after agent-fc/s |",
+             "| agents | guided | sampler | before p50 ms | after p50 ms | p50 ratio | before p99 ms | after p99 ms "
+             "| p99 ratio | before agent-fc/s | after agent-fc/s |",
              "|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in after["workloads"]:
         b = old.get(key(r))
         if b is None:
             lines.append(f"| {r['agents']} | {yes(r['guided'])} | {r['sampler']} | — | {f1(r['p50_ms'])} | — | — "
-                         f"| {f1(r['p90_ms'])} | — | — | {r['agent_forecasts_per_s']:.0f} |")
+                         f"| {f1(r['p99_ms'])} | — | — | {r['agent_forecasts_per_s']:.0f} |")
             continue
         lines.append(f"| {r['agents']} | {yes(r['guided'])} | {r['sampler']} | {f1(b['p50_ms'])} | {f1(r['p50_ms'])} "
-                     f"| {r['p50_ms'] / b['p50_ms']:.2f} | {f1(b['p90_ms'])} | {f1(r['p90_ms'])} "
-                     f"| {r['p90_ms'] / b['p90_ms']:.2f} | {b['agent_forecasts_per_s']:.0f} "
+                     f"| {r['p50_ms'] / b['p50_ms']:.2f} | {f1(b['p99_ms'])} | {f1(r['p99_ms'])} "
+                     f"| {r['p99_ms'] / b['p99_ms']:.2f} | {b['agent_forecasts_per_s']:.0f} "
                      f"| {r['agent_forecasts_per_s']:.0f} |")
     text = md.read_text() if md.exists() else ""
     text = text.split("## Before/after")[0].rstrip() + "\n\n" if text else ""
@@ -330,7 +345,7 @@ def compare(before_path: str, after_path: str, md: Path) -> None:
 
 def summary(r: dict) -> str:
     return (f"{r['agents']:4d} agents {'guided  ' if r['guided'] else 'unguided'} {r['sampler']}: "
-            f"p50 {r['p50_ms']:8.1f} ms  p90 {r['p90_ms']:8.1f}  {r['agent_forecasts_per_s']:7.0f} agent-fc/s  "
+            f"p50 {r['p50_ms']:8.1f} ms  p99 {r['p99_ms']:8.1f}  {r['agent_forecasts_per_s']:7.0f} agent-fc/s  "
             f"{r['gflop_per_forecast']:.3f} GFLOP  {r['achieved_gflops']:.1f} GFLOP/s")
 
 
