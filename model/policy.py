@@ -57,6 +57,15 @@ def truncate_features(feats: np.ndarray, keep: np.ndarray) -> np.ndarray:
     return out
 
 
+def random_truncation(feats: np.ndarray, rng: np.random.Generator, share: float, min_history: int) -> np.ndarray:
+    """Features ``(B, obs, F)`` with a ``share`` of the rows truncated to a random length >= min_history."""
+    obs = feats.shape[1]
+    keep = np.full(len(feats), obs)
+    cut = rng.random(len(feats)) < share
+    keep[cut] = rng.integers(min_history, obs + 1, int(cut.sum()))
+    return truncate_features(feats, keep)
+
+
 class Normalizer(nn.Module):
     """Per-feature affine normaliser; its fitted statistics travel inside the checkpoint."""
 

@@ -12,7 +12,7 @@ from model.bits import int2bit
 from model.chunking import ChunkGeometry, encode_search
 from model.config import DataConfig, PolicyConfig, TrainConfig
 from model.data.windows import Windows
-from model.policy import ActionPolicy, history_features, truncate_features
+from model.policy import ActionPolicy, history_features, random_truncation
 
 
 def window_tokens(windows: Windows, table: np.ndarray, geo: ChunkGeometry, max_tokens: int,
@@ -35,14 +35,6 @@ def policy_tensors(windows: Windows, dc: DataConfig, table: np.ndarray, geo: Chu
                              geo.min_step)
     tokens, mask = window_tokens(windows, table, geo, pc.max_tokens, beam)
     return feats, int2bit(torch.as_tensor(tokens), pc.n_bits), torch.as_tensor(mask)
-
-
-def _random_truncation(feats: np.ndarray, rng: np.random.Generator, share: float, min_history: int) -> np.ndarray:
-    obs = feats.shape[1]
-    keep = np.full(len(feats), obs)
-    cut = rng.random(len(feats)) < share
-    keep[cut] = rng.integers(min_history, obs + 1, int(cut.sum()))
-    return truncate_features(feats, keep)
 
 
 @torch.no_grad()
@@ -73,7 +65,7 @@ def train_policy(pc: PolicyConfig, dc: DataConfig, train: Windows, val: Windows,
     bar = tqdm(range(tc.policy_epochs), desc="policy", disable=not progress)
     for epoch in bar:
         policy.train()
-        f = torch.as_tensor(_random_truncation(feats, rng, pc.history_dropout, dc.min_history), dtype=torch.float32)
+        f = torch.as_tensor(random_truncation(feats, rng, pc.history_dropout, dc.min_history), dtype=torch.float32)
         order = torch.as_tensor(rng.permutation(len(f)))
         n_batches = max(len(order) // tc.batch_size, 1)
         if tc.max_batches_per_epoch:

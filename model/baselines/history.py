@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 
-from model.policy import Normalizer, truncate_features
+from model.policy import Normalizer
 
 
 class HistoryEncoder(nn.Module):
@@ -28,10 +27,3 @@ class HistoryEncoder(nn.Module):
         return self.mlp(self.normalizer(feats) * valid)
 
 
-def random_truncation(feats: np.ndarray, rng: np.random.Generator, share: float, min_history: int) -> np.ndarray:
-    """Features ``(B, obs, F)`` with a ``share`` of the rows truncated to a random length >= min_history."""
-    obs = feats.shape[1]
-    keep = np.full(len(feats), obs)
-    cut = rng.random(len(feats)) < share
-    keep[cut] = rng.integers(min_history, obs + 1, int(cut.sum()))
-    return truncate_features(feats, keep)

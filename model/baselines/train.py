@@ -23,12 +23,11 @@ from model.baselines.autoregressive import KIND as AR_KIND
 from model.baselines.autoregressive import ARConfig, TokenTransformer
 from model.baselines.diffusion_bc import KIND as DBC_KIND
 from model.baselines.diffusion_bc import DiffusionBC, DiffusionBCConfig, future_displacements
-from model.baselines.history import random_truncation
 from model.baselines.store import save_baseline
 from model.bundle import LoadedModel, load_model
 from model.config import DataConfig, TrainConfig, to_dict
 from model.data.windows import Windows
-from model.policy import history_features
+from model.policy import history_features, random_truncation
 from model.train import TrainJob, geometry, job_windows
 from model.train_policy import window_tokens
 
