@@ -279,13 +279,33 @@ def models_table(models: list[dict]) -> list[str]:
     return out
 
 
+def cpu_busy_share(seconds: float = 3.0) -> float:
+    """Share of all cores' time spent busy over the next ``seconds`` (from /proc/stat), before we start.
+
+    The load average is no use here: it counts this benchmark's own threads and decays over minutes.
+    """
+    def read() -> tuple[int, int]:
+        fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+        idle = fields[3] + fields[4]  # idle + iowait
+        return sum(fields), idle
+
+    try:
+        total0, idle0 = read()
+        time.sleep(seconds)
+        total1, idle1 = read()
+    except (OSError, ValueError, IndexError):
+        return float("nan")
+    return 1.0 - (idle1 - idle0) / max(total1 - total0, 1)
+
+
 def busy(meta: dict) -> str:
-    """A warning when other jobs shared the cores (threads then wait on descheduled peers), else ""."""
-    worst = max(meta["load_start"][0], meta["load_end"][0])
-    if worst < 0.5:
+    """A warning when other jobs used the cores just before the run (threads then wait on descheduled
+    peers), else ""."""
+    share = meta.get("busy_before", float("nan"))
+    if not share > 0.15:
         return ""
-    return (f"the 1-minute load average reached {worst:.2f} on {os.cpu_count()} cores, so these numbers include "
-            f"other jobs' time and are not results")
+    return (f"other processes kept {100 * share:.0f}% of the {os.cpu_count()} cores busy just before the run, so "
+            f"these numbers include other jobs' time and are not results")
 
 
 def write_md(res: dict, path: Path) -> None:
@@ -294,7 +314,8 @@ def write_md(res: dict, path: Path) -> None:
     den = res["matmul"][-1]["gflops"]
     lines = [f"# Speed ({m['date']})", "", f"Command: `{m['command']}`", "",
              f"Machine: {m['machine']}; Python {m['python']}, torch {m['torch']}, {m['threads']} threads. "
-             f"Load average (1/5/15 min) at the start {m['load_start']}, at the end {m['load_end']}. "
+             f"CPU busy with other processes just before the run: {100 * m.get('busy_before', float('nan')):.0f}%; "
+             f"load average (1/5/15 min) at the start {m['load_start']}, at the end {m['load_end']}. "
              f"Model source `{m['source']}` ({m['commit']}); checkpoint `{m['checkpoint']}`. "
              f"Run time {m['seconds']} s. The bundle samples with {res.get('default_sampler', 'ddpm')} by default.",
              "", "In-process `Forecaster.forecast`, one request per call, 20 samples, 3 tokens (12 steps). FLOPs: "
@@ -399,12 +420,14 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     mod = import_model(args.source)
     src = Path(mod.__file__).resolve().parents[1]
+    busy_before = cpu_busy_share()
     load_start, t0 = os.getloadavg(), time.time()
     res = benchmark(args, mod)
     res["meta"] = {"command": "python scripts/benchmark_speed.py " + " ".join(sys.argv[1:]), "machine": MACHINE,
                    "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
                    "threads": torch.get_num_threads(), "date": datetime.date.today().isoformat(),
-                   "load_start": [round(x, 2) for x in load_start], "load_end": [round(x, 2) for x in os.getloadavg()],
+                   "busy_before": round(busy_before, 3), "load_start": [round(x, 2) for x in load_start],
+                   "load_end": [round(x, 2) for x in os.getloadavg()],
                    "seconds": round(time.time() - t0), "source": str(src), "commit": git_commit(src),
                    "checkpoint": args.checkpoint or str(mod.DEFAULT_CHECKPOINT)}
     Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
