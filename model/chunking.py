@@ -50,9 +50,20 @@ def place_chunk(rel: np.ndarray, origin, heading, scale) -> np.ndarray:
 
 
 def start_frames(histories: list[np.ndarray], geo: ChunkGeometry) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``start_frame`` of histories of different lengths: origin (B, 2), heading (B,), scale (B,)."""
-    parts = [start_frame(h[None], geo) for h in histories]
-    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))  # type: ignore[return-value]
+    """``start_frame`` of histories of different lengths: origin (B, 2), heading (B,), scale (B,).
+
+    Histories of one length go through ``start_frame`` together (a forecast repeats each agent's history
+    once per sample, so one call per history was most of its numpy time).
+    """
+    b = len(histories)
+    origin, heading, scale = np.empty((b, 2)), np.empty(b), np.empty(b)
+    by_length: dict[int, list[int]] = {}
+    for i, h in enumerate(histories):
+        by_length.setdefault(len(h), []).append(i)
+    for idx in by_length.values():
+        o, hd, sc = start_frame(np.stack([histories[i] for i in idx]), geo)
+        origin[idx], heading[idx], scale[idx] = o, hd, sc
+    return origin, heading, scale
 
 
 def decode_from(frame: tuple[np.ndarray, np.ndarray, np.ndarray], tokens: np.ndarray, table: np.ndarray,

@@ -70,6 +70,8 @@ class Forecaster:
         ccfg = self.codec.cfg
         self.geo = ChunkGeometry(ccfg.chunk_steps, ccfg.scale_floor, self.data_cfg.stationary_speed * self.data_cfg.dt)
         self.table = self.codec.code_table().double().numpy()
+        # The same table as a torch tensor for guidance; made here, outside inference mode, so autograd may use it.
+        self.table_tensor = torch.as_tensor(self.table, dtype=torch.float32)
         self.reach = reach
         self.encode_beam = int(loaded.manifest.get("encode_beam", 1))
         self.context_source = loaded.manifest.get("context_source", "neighbors")
@@ -117,12 +119,19 @@ class Forecaster:
         return neighbor_context(req.histories, dc.context_sectors, dc.context_radius, self.geo.min_step)
 
     def _features(self, histories: list[np.ndarray], contexts: list[np.ndarray] | None) -> torch.Tensor:
+        """Policy features (A, obs_steps, F); histories of one length are featurised together."""
         dc = self.data_cfg
-        feats = [history_features(h[None], None if contexts is None else contexts[i][None], dc.obs_steps,
-                                  dc.context_dim, self.geo.min_step) for i, h in enumerate(histories)]
-        return torch.as_tensor(np.concatenate(feats), dtype=torch.float32)
+        out = np.empty((len(histories), dc.obs_steps, 5 + dc.context_dim))
+        by_length: dict[int, list[int]] = {}
+        for i, h in enumerate(histories):
+            by_length.setdefault(len(h), []).append(i)
+        for idx in by_length.values():
+            ctx = None if contexts is None else np.stack([contexts[i] for i in idx])
+            out[idx] = history_features(np.stack([histories[i] for i in idx]), ctx, dc.obs_steps, dc.context_dim,
+                                        self.geo.min_step)
+        return torch.as_tensor(out, dtype=torch.float32)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def forecast(self, requests: list[SceneRequest]) -> list[SceneForecast]:
         """Forecast several scenes at once; requests with the same num_tokens share one network batch."""
         results: list[SceneForecast | None] = [None] * len(requests)

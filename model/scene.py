@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.data.context import sector_context
 from model.frames import headings
 
 
@@ -24,6 +23,28 @@ def aligned_others(histories: list[np.ndarray], i: int) -> np.ndarray:
 
 
 def neighbor_context(histories: list[np.ndarray], n_sectors: int, radius: float, min_step: float) -> list[np.ndarray]:
-    """Social context (T_i, n_sectors) of every agent, from the other agents of the same scene."""
-    return [sector_context(h, headings(h, min_step), aligned_others(histories, i), n_sectors, radius)
-            for i, h in enumerate(histories)]
+    """Social context (T_i, n_sectors) of every agent, from the other agents of the same scene.
+
+    The same as ``sector_context(h_i, headings(h_i), aligned_others(histories, i))`` for each agent, computed
+    for all pairs at once (a scene of 64 agents took 14 ms agent by agent).
+    """
+    a = len(histories)
+    if a == 1:
+        return [np.zeros((len(histories[0]), n_sectors))]
+    t = max(len(h) for h in histories)
+    pos = np.full((a, t, 2), np.nan)  # histories aligned at their last step, NaN before their first
+    head = np.zeros((a, t))
+    for i, h in enumerate(histories):
+        pos[i, t - len(h):] = h
+        head[i, t - len(h):] = headings(h, min_step)
+    rel = pos[None, :, :, :] - pos[:, None, :, :]  # (agent i, other j, T, 2)
+    dist = np.hypot(rel[..., 0], rel[..., 1])
+    present = np.isfinite(dist) & (dist > 1e-6)
+    present[np.arange(a), np.arange(a)] = False  # never oneself
+    bearing = np.where(present, np.arctan2(rel[..., 1], rel[..., 0]) - head[:, None, :], 0.0)
+    sector = np.floor(((bearing + np.pi) % (2 * np.pi)) / (2 * np.pi) * n_sectors).astype(np.int64)
+    sector = np.clip(sector, 0, n_sectors - 1)
+    near = np.where(present, np.clip(1.0 - dist / radius, 0.0, 1.0), 0.0)  # (i, j, T)
+    onehot = sector[..., None] == np.arange(n_sectors)  # (i, j, T, S)
+    out = np.where(onehot, near[..., None], 0.0).max(axis=1)  # (i, T, S)
+    return [out[i, t - len(h):] for i, h in enumerate(histories)]

@@ -72,7 +72,7 @@ class ReachRuntime:
         if self.cfg.soft_decode == "table":
             # E_p[decoder(code)]: one matmul with the decoded chunk table; equals the hard decoding
             # exactly once the code probabilities are one-hot.
-            table = torch.as_tensor(forecaster.table, dtype=torch.float32).flatten(1)  # (n_codes, C * 2)
+            table = forecaster.table_tensor.flatten(1)  # (n_codes, C * 2)
 
             def relative_chunks(probs: torch.Tensor) -> torch.Tensor:
                 return (probs @ table).unflatten(-1, (self.chunk_steps, 2))
