@@ -59,6 +59,17 @@ class EncodeResult:
     fde: float
 
 
+def check_request(req: SceneRequest, max_tokens: int, min_history: int) -> None:
+    """ValueError for a request a forecaster cannot answer (ours and the baselines share this)."""
+    if not 1 <= req.num_tokens <= max_tokens:
+        raise ValueError(f"num_tokens must be in [1, {max_tokens}]")
+    if req.num_samples < 1 or req.guidance_scale < 0 or not req.histories:
+        raise ValueError("num_samples must be >= 1, guidance_scale >= 0, and there must be agents")
+    for h in req.histories:
+        if h.ndim != 2 or h.shape[1] != 2 or len(h) < min_history or not np.isfinite(h).all():
+            raise ValueError(f"each history must be (T >= {min_history}, 2) finite points")
+
+
 class Forecaster:
     def __init__(self, loaded, reach=None):
         self.model = loaded
@@ -145,13 +156,7 @@ class Forecaster:
         return results  # type: ignore[return-value]
 
     def _check(self, req: SceneRequest) -> None:
-        if not 1 <= req.num_tokens <= self.policy.cfg.max_tokens:
-            raise ValueError(f"num_tokens must be in [1, {self.policy.cfg.max_tokens}]")
-        if req.num_samples < 1 or req.guidance_scale < 0 or not req.histories:
-            raise ValueError("num_samples must be >= 1, guidance_scale >= 0, and there must be agents")
-        for h in req.histories:
-            if h.ndim != 2 or h.shape[1] != 2 or len(h) < self.data_cfg.min_history or not np.isfinite(h).all():
-                raise ValueError(f"each history must be (T >= {self.data_cfg.min_history}, 2) finite points")
+        check_request(req, self.policy.cfg.max_tokens, self.data_cfg.min_history)
 
     def _forecast_group(self, reqs: list[SceneRequest], tau: int) -> list[SceneForecast]:
         pc = self.policy.cfg

@@ -16,7 +16,7 @@ import torch
 from model.baselines.store import LoadedBaseline
 from model.chunking import ChunkGeometry
 from model.config import DataConfig
-from model.forecaster import SceneForecast, SceneRequest
+from model.forecaster import SceneForecast, SceneRequest, check_request
 from model.policy import history_features
 from model.scene import neighbor_context
 
@@ -77,13 +77,7 @@ class BaselineForecaster:
 
     def check(self, req: SceneRequest) -> None:
         """ValueError for a request this model cannot answer."""
-        if not 1 <= req.num_tokens <= self.max_tokens:
-            raise ValueError(f"num_tokens must be in [1, {self.max_tokens}]")
-        if req.num_samples < 1 or req.guidance_scale < 0 or not req.histories:
-            raise ValueError("num_samples must be >= 1, guidance_scale >= 0, and there must be agents")
-        for h in req.histories:
-            if h.ndim != 2 or h.shape[1] != 2 or len(h) < self.data_cfg.min_history or not np.isfinite(h).all():
-                raise ValueError(f"each history must be (T >= {self.data_cfg.min_history}, 2) finite points")
+        check_request(req, self.max_tokens, self.data_cfg.min_history)
 
     @torch.no_grad()
     def forecast(self, requests: list[SceneRequest]) -> list[SceneForecast]:
