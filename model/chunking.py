@@ -55,15 +55,32 @@ def start_frames(histories: list[np.ndarray], geo: ChunkGeometry) -> tuple[np.nd
     Histories of one length go through ``start_frame`` together (a forecast repeats each agent's history
     once per sample, so one call per history was most of its numpy time).
     """
-    b = len(histories)
+    uniq, inverse = unique_objects(histories)
+    b = len(uniq)
     origin, heading, scale = np.empty((b, 2)), np.empty(b), np.empty(b)
     by_length: dict[int, list[int]] = {}
-    for i, h in enumerate(histories):
+    for i, h in enumerate(uniq):
         by_length.setdefault(len(h), []).append(i)
     for idx in by_length.values():
-        o, hd, sc = start_frame(np.stack([histories[i] for i in idx]), geo)
+        o, hd, sc = start_frame(np.stack([uniq[i] for i in idx]), geo)
         origin[idx], heading[idx], scale[idx] = o, hd, sc
-    return origin, heading, scale
+    return origin[inverse], heading[inverse], scale[inverse]
+
+
+def unique_objects(items: list) -> tuple[list, np.ndarray]:
+    """The distinct objects of ``items`` (by identity, first-seen order) and, per item, its index among them.
+
+    A forecast lists each agent's history once per sample, as the same array object; per-history work
+    is then done once per agent.
+    """
+    first: dict[int, int] = {}
+    uniq, inverse = [], np.empty(len(items), np.int64)
+    for i, item in enumerate(items):
+        j = first.setdefault(id(item), len(uniq))
+        if j == len(uniq):
+            uniq.append(item)
+        inverse[i] = j
+    return uniq, inverse
 
 
 def decode_from(frame: tuple[np.ndarray, np.ndarray, np.ndarray], tokens: np.ndarray, table: np.ndarray,

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from model.bits import code_log_probs
-from model.chunking import decode_soft, start_frames
+from model.chunking import decode_soft, start_frames, unique_objects
 from model.config import ReachConfig
 from model.reach.field import ReachField
 from model.reach.guidance import feasibility_hard, make_guidance, select_sets
@@ -19,15 +19,19 @@ from model.sampler import GuidancePlan
 
 
 def pad_histories(histories: list[np.ndarray], keep: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The last ``keep`` points of each history, left-padded with its first point: (B, keep, 2), lengths (B,)."""
-    out = np.empty((len(histories), keep, 2))
-    lengths = np.empty(len(histories), np.int64)
-    for i, h in enumerate(histories):
+    """The last ``keep`` points of each history, left-padded with its first point: (B, keep, 2), lengths (B,).
+
+    A history object listed several times (one per sample) is padded once.
+    """
+    uniq, inverse = unique_objects(histories)
+    out = np.empty((len(uniq), keep, 2))
+    lengths = np.empty(len(uniq), np.int64)
+    for i, h in enumerate(uniq):
         tail = h[-keep:]
         out[i, keep - len(tail):] = tail
         out[i, :keep - len(tail)] = tail[0]
         lengths[i] = len(tail)
-    return torch.as_tensor(out, dtype=torch.float32), torch.as_tensor(lengths)
+    return torch.as_tensor(out[inverse], dtype=torch.float32), torch.as_tensor(lengths[inverse])
 
 
 class ReachRuntime:
