@@ -40,6 +40,7 @@ def code_log_probs(bits: torch.Tensor, temperature: float = 0.5) -> torch.Tensor
     product over its bits. Differentiable in ``bits``.
     """
     patterns = code_patterns(bits.shape[-1]).to(bits)
-    on = torch.nn.functional.logsigmoid(bits / temperature)
-    off = torch.nn.functional.logsigmoid(-bits / temperature)
-    return on @ patterns.T + off @ (1 - patterns).T
+    x = bits / temperature
+    # sum_j [p_j log s(x_j) + (1 - p_j) log s(-x_j)] = x @ p + sum_j log s(-x_j), as log s(x) - log s(-x) = x:
+    # one matmul instead of two (guidance calls this on every guided step).
+    return x @ patterns.T + torch.nn.functional.logsigmoid(-x).sum(-1, keepdim=True)

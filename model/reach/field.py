@@ -18,28 +18,28 @@ _OUTSIDE_SLOPE = 1.0
 
 
 def _corner_setup(sizes, index: torch.Tensor, coords: torch.Tensor):
-    """Linear indices of the 16 corners (N, 16), per-axis weights (4 x (N, 2)) and d(weight)/d(coord)."""
+    """Linear indices of the 16 corners (N, 16), fractional positions in the cell (N, 4) and
+    d(position)/d(coord) (N, 4): 0 where a coordinate was clamped.
+
+    All four axes at once (a few ops on (N, 4) instead of a dozen per axis): the op count, not the
+    arithmetic, is what this costs at guidance sizes.
+    """
     n = coords.shape[0]
-    lin = index.long().view(n, 1)
-    weights, slopes = [], []
-    for d in range(4):
-        c = coords[:, d]
-        if d < 3:
-            inside = (c >= 0.0) & (c <= sizes[d] - 1.0)  # clamped coordinates have zero gradient
-            c = c.clamp(0.0, sizes[d] - 1.0)
-            i0 = c.floor().clamp(max=sizes[d] - 2).long()
-        else:
-            c = torch.remainder(c, float(sizes[d]))
-            inside = torch.ones_like(c, dtype=torch.bool)
-            i0 = c.floor().long().clamp(max=sizes[d] - 1)
-        w = c - i0.to(c.dtype)
-        i = torch.stack([i0, i0 + 1], 1)
-        if d == 3:
-            i = i % sizes[3]
-        lin = (lin.unsqueeze(2) * sizes[d] + i.unsqueeze(1)).reshape(n, -1)
-        weights.append(torch.stack([1.0 - w, w], 1))
-        slopes.append(inside.to(c.dtype))
-    return lin, weights, slopes
+    hi = coords.new_tensor([sizes[0] - 1.0, sizes[1] - 1.0, sizes[2] - 1.0])
+    first = coords[:, :3]
+    slopes = torch.cat([((first >= 0.0) & (first <= hi)).to(coords.dtype), coords.new_ones(n, 1)], 1)
+    c = torch.cat([torch.minimum(first.clamp(min=0.0), hi), torch.remainder(coords[:, 3:], float(sizes[3]))], 1)
+    top = torch.tensor([sizes[0] - 2, sizes[1] - 2, sizes[2] - 2, sizes[3] - 1], device=coords.device)
+    i0 = torch.minimum(c.floor().long(), top)  # (N, 4)
+    w = c - i0.to(c.dtype)
+    strides = torch.tensor([sizes[1] * sizes[2] * sizes[3], sizes[2] * sizes[3], sizes[3]], device=coords.device)
+    base = index.long() * (sizes[0] * strides[0]) + (i0[:, :3] * strides).sum(1)  # (N,)
+    bits = torch.tensor([[(c_ >> 2) & 1, (c_ >> 1) & 1, c_ & 1] for c_ in range(8)], device=coords.device)
+    lin8 = base.unsqueeze(1) + (bits * strides).sum(1).unsqueeze(0)  # (N, 8): corners of axes 0-2
+    h0 = i0[:, 3]
+    h1 = torch.where(h0 + 1 == sizes[3], torch.zeros_like(h0), h0 + 1)  # the heading axis wraps
+    lin = (lin8.unsqueeze(2) + torch.stack([h0, h1], 1).unsqueeze(1)).reshape(n, 16)
+    return lin, w, slopes
 
 
 class _Multilinear4d(torch.autograd.Function):
@@ -49,21 +49,25 @@ class _Multilinear4d(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, flat: torch.Tensor, index: torch.Tensor, coords: torch.Tensor, sizes: tuple) -> torch.Tensor:
-        lin, (w0, w1, w2, w3), slopes = _corner_setup(sizes, index, coords)
+        lin, w, slopes = _corner_setup(sizes, index, coords)
         n = coords.shape[0]
+        w0, w1, w2, w3 = w[:, 0], w[:, 1].view(n, 1), w[:, 2].view(n, 1, 1), w[:, 3].view(n, 1, 1, 1)
         c4 = flat[lin].view(n, 2, 2, 2, 2)  # axes (i0, i1, i2, i3)
-        c3 = (c4 * w3.view(n, 1, 1, 1, 2)).sum(-1)  # (n, 2, 2, 2): axis 3 contracted
-        c2 = (c3 * w2.view(n, 1, 1, 2)).sum(-1)
-        c1 = (c2 * w1.view(n, 1, 2)).sum(-1)
-        value = (c1 * w0).sum(-1)
+        c3 = torch.lerp(c4[..., 0], c4[..., 1], w3)  # (n, 2, 2, 2): axis 3 contracted
+        c2 = torch.lerp(c3[..., 0], c3[..., 1], w2)
+        c1 = torch.lerp(c2[..., 0], c2[..., 1], w1)
+        value = torch.lerp(c1[:, 0], c1[:, 1], w0)
         if ctx.needs_input_grad[2]:
-            a01 = w0.view(n, 2, 1) * w1.view(n, 1, 2)  # weights of axes 0 and 1, (n, 2, 2)
-            g0 = c1[:, 1] - c1[:, 0]
-            g1 = ((c2[:, :, 1] - c2[:, :, 0]) * w0).sum(-1)
-            g2 = ((c3[..., 1] - c3[..., 0]) * a01).sum((-1, -2))
-            g3 = (((c4[..., 1] - c4[..., 0]) * w2.view(n, 1, 1, 2)).sum(-1) * a01).sum((-1, -2))
-            grad = torch.stack([g0, g1, g2, g3], 1) * torch.stack(slopes, 1)
-            ctx.save_for_backward(grad)
+            # d value / d w_d: the difference of the two faces along axis d, interpolated over the others.
+            d4 = c4[..., 1] - c4[..., 0]
+            d4 = torch.lerp(d4[..., 0], d4[..., 1], w2.view(n, 1, 1))
+            d4 = torch.lerp(d4[..., 0], d4[..., 1], w1)
+            d3 = c3[..., 1] - c3[..., 0]
+            d3 = torch.lerp(d3[..., 0], d3[..., 1], w1)
+            d2 = c2[..., 1] - c2[..., 0]
+            grad = torch.stack([c1[:, 1] - c1[:, 0], torch.lerp(d2[:, 0], d2[:, 1], w0),
+                                torch.lerp(d3[:, 0], d3[:, 1], w0), torch.lerp(d4[:, 0], d4[:, 1], w0)], 1)
+            ctx.save_for_backward(grad * slopes)
         return value
 
     @staticmethod
