@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from model.chunking import ChunkGeometry, decode_soft, decode_tokens, encode_search, start_frame
+from model.chunking import ChunkGeometry, decode_soft, decode_tokens, encode_search, start_frame, start_frames
 from model.codec import HAQCodec
 from model.config import CodecConfig, DataConfig
 from model.data.synthetic import synthetic_recordings
@@ -73,3 +73,15 @@ def test_start_frame_scale_floor():
     hist = np.array([[[0.0, 0.0], [0.01, 0.0]]])
     _, _, scale = start_frame(hist, GEO)
     assert scale[0] == GEO.scale_floor
+
+
+def test_start_frames_of_mixed_lengths_and_repeated_histories_equal_one_by_one():
+    geo = ChunkGeometry(4, 0.12, 0.04)
+    rng = np.random.default_rng(3)
+    agents = [np.cumsum(rng.normal(0, 0.4, (n, 2)), 0) for n in (2, 5, 8, 8, 3)]
+    histories = [h for h in agents for _ in range(3)] + [agents[1].copy()]  # repeats, and an equal copy
+    got = start_frames(histories, geo)
+    for i, h in enumerate(histories):
+        one = start_frame(h[None], geo)
+        for g, o in zip(got, one):
+            np.testing.assert_array_equal(g[i], o[0])
