@@ -19,17 +19,15 @@ import json
 import os
 import platform
 import shlex
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import numpy as np
+
+from service.child_process import ServeProcess, proc_status
 
 REPO = Path(__file__).resolve().parents[1]
 LOCUSTFILE = REPO / "scripts" / "locustfile.py"
@@ -40,66 +38,15 @@ LOCUST_GRACE_S = 120.0  # locust start-up and shutdown beyond --duration before 
 MAX_USERS, MAX_DURATION_S = 256, 3600  # bounds on what one run may ask for
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def rss_mib(pid: int) -> dict[str, float]:
     """Resident memory now (VmRSS) and at its peak so far (VmHWM), in MiB."""
-    out = {}
-    with open(f"/proc/{pid}/status", encoding="ascii") as handle:
-        for line in handle:
-            key, _, value = line.partition(":")
-            if key in ("VmRSS", "VmHWM"):
-                out[key] = round(int(value.split()[0]) / 1024, 1)
-    return {"rss_mib": out["VmRSS"], "peak_rss_mib": out["VmHWM"]}
+    kb = proc_status(pid)
+    return {"rss_mib": round(kb["VmRSS"] / 1024, 1), "peak_rss_mib": round(kb["VmHWM"] / 1024, 1)}
 
 
-class Server:
-    """``python -m service.cli serve`` on 127.0.0.1, logging to a file; killed on exit if SIGTERM did not stop it."""
-
-    def __init__(self, checkpoint: Path, log_path: Path) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        argv = [sys.executable, "-m", "service.cli", "serve", "--checkpoint", str(checkpoint),
-                "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"]
-        self._log = open(log_path, "wb")  # a file, not a pipe: a full pipe would block the server
-        self.proc = subprocess.Popen(argv, cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-                                     stdout=self._log, stderr=subprocess.STDOUT)
-
-    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> float:
-        start = time.monotonic()
-        while time.monotonic() - start < timeout_s:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"the server exited with {self.proc.returncode}; see {self._log.name}")
-            try:
-                with urllib.request.urlopen(self.url + "/readyz", timeout=2) as resp:
-                    if resp.status == 200:
-                        return time.monotonic() - start
-            except (urllib.error.URLError, OSError):
-                pass  # not listening yet, or 503 while warming up
-            time.sleep(0.5)
-        raise TimeoutError(f"the server was not ready after {timeout_s} s; see {self._log.name}")
-
-    def stop(self, timeout_s: float = 60.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            return self.proc.wait(10)
-
-    def __enter__(self) -> Server:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(10)
-        self._log.close()
+def start_server(checkpoint: Path, work: Path) -> ServeProcess:
+    """The server as a child process, with the service's default settings and threads."""
+    return ServeProcess(checkpoint, work, log_level="warning")
 
 
 def locust_argv(url: str, users: int, duration_s: int, csv_prefix: Path) -> list[str]:
@@ -162,18 +109,23 @@ def run(args: argparse.Namespace, work: Path) -> dict:
                                 "--host URL --csv PREFIX --only-summary",
               "machine": machine(), "checkpoint": str(args.checkpoint), "duration_s": args.duration,
               "wait_s": args.wait_s, "work_dir": str(work), "levels": []}
-    with Server(args.checkpoint, work / "server.log") as server:
-        print(f"server pid {server.proc.pid} on {server.url}: waiting for /readyz", flush=True)
-        result["ready_after_s"] = round(server.wait_ready(), 1)
-        result["rss_ready"] = rss_mib(server.proc.pid)
+    with start_server(args.checkpoint, work) as server:
+        print(f"server pid {server.pid} on {server.url}: waiting for /readyz", flush=True)
+        t0 = time.monotonic()
+        server.wait_ready(READY_TIMEOUT_S)
+        result["ready_after_s"] = round(time.monotonic() - t0, 1)
+        result["rss_ready"] = rss_mib(server.pid)
         for users in args.users:
-            before = rss_mib(server.proc.pid)
+            before = rss_mib(server.pid)
             level = run_level(server.url, users, args, work)
-            level.update(rss_before=before, rss_after=rss_mib(server.proc.pid),
+            level.update(rss_before=before, rss_after=rss_mib(server.pid),
                          load_average_after=[round(x, 2) for x in os.getloadavg()])
             result["levels"].append(level)
             print(progress(level), flush=True)
-        result["server_exit_code"] = server.stop()
+        try:
+            result["server_exit_code"] = server.terminate()
+        except subprocess.TimeoutExpired:
+            result["server_exit_code"] = "killed: no exit within 60 s of SIGTERM"
     return result
 
 
