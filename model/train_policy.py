@@ -37,6 +37,30 @@ def policy_tensors(windows: Windows, dc: DataConfig, table: np.ndarray, geo: Chu
     return feats, int2bit(torch.as_tensor(tokens), pc.n_bits), torch.as_tensor(mask)
 
 
+def train_epoch(model: torch.nn.Module, feats: np.ndarray, target: torch.Tensor, mask: torch.Tensor,
+                opt: torch.optim.Optimizer, rng: np.random.Generator, batch_size: int, max_batches: int,
+                min_history: int) -> torch.Tensor:
+    """One epoch of ``model.loss(feats, target, mask)`` over shuffled batches; returns the last batch's loss.
+
+    feats (N, obs, F) numpy; a share ``model.cfg.history_dropout`` of the histories is truncated afresh each
+    epoch (see ``random_truncation``). max_batches: 0 for the whole split. Our policy and the baselines
+    train with this loop.
+    """
+    model.train()
+    f = torch.as_tensor(random_truncation(feats, rng, model.cfg.history_dropout, min_history), dtype=torch.float32)
+    order = torch.as_tensor(rng.permutation(len(f)))
+    n_batches = max(len(order) // batch_size, 1)
+    if max_batches:
+        n_batches = min(n_batches, max_batches)
+    for b in range(n_batches):
+        idx = order[b * batch_size:(b + 1) * batch_size]
+        loss = model.loss(f[idx], target[idx], mask[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return loss
+
+
 @torch.no_grad()
 def validation_loss(policy: ActionPolicy, feats: np.ndarray, bits: torch.Tensor, mask: torch.Tensor,
                     seed: int) -> float:
@@ -64,18 +88,8 @@ def train_policy(pc: PolicyConfig, dc: DataConfig, train: Windows, val: Windows,
     best, best_state, history = None, None, []
     bar = tqdm(range(tc.policy_epochs), desc="policy", disable=not progress)
     for epoch in bar:
-        policy.train()
-        f = torch.as_tensor(random_truncation(feats, rng, pc.history_dropout, dc.min_history), dtype=torch.float32)
-        order = torch.as_tensor(rng.permutation(len(f)))
-        n_batches = max(len(order) // tc.batch_size, 1)
-        if tc.max_batches_per_epoch:
-            n_batches = min(n_batches, tc.max_batches_per_epoch)
-        for b in range(n_batches):
-            idx = order[b * tc.batch_size:(b + 1) * tc.batch_size]
-            loss = policy.loss(f[idx], bits[idx], mask[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        loss = train_epoch(policy, feats, bits, mask, opt, rng, tc.batch_size, tc.max_batches_per_epoch,
+                           dc.min_history)
         sched.step()
         v = validation_loss(policy, v_feats, v_bits, v_mask, tc.seed)
         history.append({"epoch": epoch, "loss": float(loss.detach()), "val_loss": v})

@@ -27,9 +27,9 @@ from model.baselines.store import save_baseline
 from model.bundle import LoadedModel, load_model
 from model.config import DataConfig, TrainConfig, to_dict
 from model.data.windows import Windows
-from model.policy import history_features, random_truncation
+from model.policy import history_features
 from model.train import TrainJob, geometry, job_windows
-from model.train_policy import window_tokens
+from model.train_policy import train_epoch, window_tokens
 
 KINDS = (DBC_KIND, AR_KIND)
 
@@ -93,19 +93,8 @@ def fit(model: nn.Module, train: Split, val: Split, tc: BaselineTrainConfig, min
     bar = tqdm(range(tc.epochs), desc=desc, disable=not progress)
     for epoch in bar:
         t0 = time.time()
-        model.train()
-        f = torch.as_tensor(random_truncation(train.feats, rng, model.cfg.history_dropout, min_history),
-                            dtype=torch.float32)
-        order = torch.as_tensor(rng.permutation(len(f)))
-        n_batches = max(len(order) // tc.batch_size, 1)
-        if tc.max_batches_per_epoch:
-            n_batches = min(n_batches, tc.max_batches_per_epoch)
-        for b in range(n_batches):
-            idx = order[b * tc.batch_size:(b + 1) * tc.batch_size]
-            loss = model.loss(f[idx], train.target[idx], train.mask[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+        loss = train_epoch(model, train.feats, train.target, train.mask, opt, rng, tc.batch_size,
+                           tc.max_batches_per_epoch, min_history)
         sched.step()
         v = validation_loss(model, val, tc.seed)
         history.append({"epoch": epoch, "loss": float(loss.detach()), "val_loss": v,
