@@ -174,15 +174,19 @@ class Forecaster:
         # One history encoding per agent, shared by its samples.
         per_agent = torch.cat([torch.full((a,), s) for a, s in counts])
         cond = self.policy.encode_history(torch.cat(feats)).repeat_interleave(per_agent, 0)
+        # Start frames and reachability rows once: guidance needs them, and so do decoding and feasibility.
+        frame = start_frames(hists, self.geo)
+        rows = self.reach.history_rows(hists) if self.reach is not None else None
         hook, guided = None, None
-        if self.reach is not None and bool((scale > 0).any()):
+        if rows is not None and bool((scale > 0).any()):
             guided = torch.nonzero(scale > 0).flatten()
-            hook = self.reach.guidance_hook(self, [hists[i] for i in guided.tolist()])
+            g = guided.numpy()
+            hook = self.reach.guidance_hook(self, rows.select(guided), tuple(f[g] for f in frame))
         plan = self.reach.plan if self.reach is not None else GuidancePlan()
         bits = sample_bits(self.policy, cond, SampleNoise.cat(noises), scale, hook, guided, self.ddim_steps, plan)
         tokens = bit2int(bits).numpy()
-        traj = decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo)
-        feas = self.feasibility(hists, traj)
+        traj = decode_from(frame, tokens, self.table, self.geo)
+        feas = self.reach.feasibility(rows, traj) if rows is not None else np.ones(len(traj))
         out, start = [], 0
         for agents, samples in counts:
             n = agents * samples

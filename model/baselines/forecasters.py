@@ -18,8 +18,7 @@ from model.chunking import ChunkGeometry, decode_from, start_frames
 from model.codec import HAQCodec
 from model.config import CodecConfig
 from model.forecaster import SceneRequest
-from model.reach.guidance import make_guidance, select_sets
-from model.reach.runtime import pad_histories
+from model.reach.guidance import make_guidance
 from model.sampler import SampleNoise
 
 
@@ -49,10 +48,9 @@ class DiffusionBCForecaster(BaselineForecaster):
 
     def _guidance(self, hists: list[np.ndarray], origin: torch.Tensor, heading: torch.Tensor):
         rt = self.reach
-        hist, lengths = pad_histories(hists, rt.history_keep)
-        sets = select_sets(rt.field, hist, rt.cfg.speed_margin, lengths)
-        return make_guidance(rt.field, lambda x: self.model.to_world(x, origin, heading), hist, sets, 1.0,
-                             self.geo.chunk_steps, rt.cfg.softness, lengths)
+        rows = rt.history_rows(hists)
+        return make_guidance(rt.field, lambda x: self.model.to_world(x, origin, heading), rows.points, rows.sets,
+                             1.0, self.geo.chunk_steps, rt.cfg.softness, rows.lengths)
 
     def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
                 gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:

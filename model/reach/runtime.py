@@ -7,11 +7,13 @@ on, so padding never counts as motion.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 from model.bits import code_log_probs
-from model.chunking import decode_soft, start_frames, unique_objects
+from model.chunking import decode_soft, unique_objects
 from model.config import ReachConfig
 from model.reach.field import ReachField
 from model.reach.guidance import feasibility_hard, make_guidance, select_sets
@@ -34,12 +36,30 @@ def pad_histories(histories: list[np.ndarray], keep: int) -> tuple[torch.Tensor,
     return torch.as_tensor(out[inverse], dtype=torch.float32), torch.as_tensor(lengths[inverse])
 
 
+def guidance_plan(cfg: ReachConfig) -> GuidancePlan:
+    """The sampler's guidance plan from a reach config; ValueError for a bad one."""
+    return GuidancePlan(cfg.guide_point, cfg.guide_last_steps, cfg.guide_gain)
+
+
+@dataclass(frozen=True)
+class HistoryRows:
+    """Histories as the reachability checks read them, one row per sample."""
+
+    points: torch.Tensor  # (B, keep, 2) world points, left-padded (see pad_histories)
+    lengths: torch.Tensor  # (B,) real points at the end of each row
+    sets: torch.Tensor  # (B,) the v_max set each row is held to
+
+    def select(self, rows: torch.Tensor) -> HistoryRows:
+        return HistoryRows(self.points[rows], self.lengths[rows], self.sets[rows])
+
+
 class ReachRuntime:
     def __init__(self, field: ReachField, cfg: ReachConfig, chunk_steps: int, history_keep: int = 8):
         if cfg.soft_decode not in ("table", "code_vector"):
             raise ValueError(f"reach config: soft_decode must be 'table' or 'code_vector', got {cfg.soft_decode!r}")
         self.field, self.cfg, self.chunk_steps = field, cfg, chunk_steps
         self.history_keep = max(history_keep, chunk_steps + 1)  # a transition needs C states + 1 point
+        guidance_plan(cfg)  # a bad plan in the bundle is an error at load, not at the first forecast
 
     @classmethod
     def from_tensors(cls, cfg: ReachConfig, tensors: dict[str, torch.Tensor], dt: float,
@@ -52,25 +72,29 @@ class ReachRuntime:
     @property
     def plan(self) -> GuidancePlan:
         """Where and when the sampler takes the guidance gradient (from the bundle's reach config)."""
-        return GuidancePlan(self.cfg.guide_point, self.cfg.guide_last_steps, self.cfg.guide_gain)
+        return guidance_plan(self.cfg)
 
     def describe(self) -> list[dict[str, float]]:
         return self.field.describe()
 
-    def _history(self, histories: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        hist, lengths = pad_histories(histories, self.history_keep)
-        return hist, lengths, select_sets(self.field, hist, self.cfg.speed_margin, lengths)
+    def history_rows(self, histories: list[np.ndarray]) -> HistoryRows:
+        """The padded histories, their lengths and their v_max sets; per history object, once."""
+        points, lengths = pad_histories(histories, self.history_keep)
+        return HistoryRows(points, lengths, select_sets(self.field, points, self.cfg.speed_margin, lengths))
 
-    def feasibility(self, histories: list[np.ndarray], futures: np.ndarray) -> np.ndarray:
+    def feasibility(self, histories: list[np.ndarray] | HistoryRows, futures: np.ndarray) -> np.ndarray:
         """Hard feasibility (B,) in [0, 1] of world futures (B, H, 2) after each history."""
-        hist, lengths, sets = self._history(histories)
+        rows = histories if isinstance(histories, HistoryRows) else self.history_rows(histories)
         fut = torch.as_tensor(futures, dtype=torch.float32)
-        return feasibility_hard(self.field, hist, fut, sets, self.chunk_steps, lengths).double().numpy()
+        return feasibility_hard(self.field, rows.points, fut, rows.sets, self.chunk_steps,
+                                rows.lengths).double().numpy()
 
-    def guidance_hook(self, forecaster, histories: list[np.ndarray]):
-        """grad_log_p(A (B_g, tau, n_bits), k) -> (B_g, tau, n_bits) for these histories (unscaled)."""
-        hist, lengths, sets = self._history(histories)
-        frame = start_frames(histories, forecaster.geo)
+    def guidance_hook(self, forecaster, rows: HistoryRows, frame: tuple[np.ndarray, np.ndarray, np.ndarray]):
+        """grad_log_p(A (B_g, tau, n_bits), k) -> (B_g, tau, n_bits) for these rows (unscaled).
+
+        rows: ``history_rows`` of the guided samples; frame: their ``start_frames`` (the Forecaster has
+        both already, for the final feasibility and the decoding).
+        """
         codec = forecaster.codec
         temperature = self.cfg.bit_temperature
         if self.cfg.soft_decode == "table":
@@ -92,4 +116,5 @@ class ReachRuntime:
             probs = code_log_probs(bits, temperature).exp()
             return decode_soft(frame, relative_chunks(probs), forecaster.geo)
 
-        return make_guidance(self.field, decode_bits, hist, sets, 1.0, self.chunk_steps, self.cfg.softness, lengths)
+        return make_guidance(self.field, decode_bits, rows.points, rows.sets, 1.0, self.chunk_steps, self.cfg.softness,
+                             rows.lengths)
