@@ -58,13 +58,18 @@ def start_frames(histories: list[np.ndarray], geo: ChunkGeometry) -> tuple[np.nd
     uniq, inverse = unique_objects(histories)
     b = len(uniq)
     origin, heading, scale = np.empty((b, 2)), np.empty(b), np.empty(b)
-    by_length: dict[int, list[int]] = {}
-    for i, h in enumerate(uniq):
-        by_length.setdefault(len(h), []).append(i)
-    for idx in by_length.values():
+    for idx in indices_by_length(uniq):
         o, hd, sc = start_frame(np.stack([uniq[i] for i in idx]), geo)
         origin[idx], heading[idx], scale[idx] = o, hd, sc
     return origin[inverse], heading[inverse], scale[inverse]
+
+
+def indices_by_length(items: list) -> list[list[int]]:
+    """Indices of ``items`` grouped by ``len``, so each group stacks into one array (first-seen order)."""
+    groups: dict[int, list[int]] = {}
+    for i, item in enumerate(items):
+        groups.setdefault(len(item), []).append(i)
+    return list(groups.values())
 
 
 def unique_objects(items: list) -> tuple[list, np.ndarray]:

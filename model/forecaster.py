@@ -19,9 +19,8 @@ from model.bits import bit2int
 from model.bundle import load_model
 from model.checkpoint import CheckpointError
 from model.chunking import ChunkGeometry, decode_from, encode_search, start_frames
-from model.policy import history_features
 from model.sampler import GuidancePlan, SampleNoise, sample_bits
-from model.scene import neighbor_context
+from model.scene import scene_features
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default"
 
@@ -123,24 +122,10 @@ class Forecaster:
         }
 
     # -- forecasting ------------------------------------------------------------------------------
-    def _contexts(self, req: SceneRequest) -> list[np.ndarray] | None:
-        if req.contexts is not None or self.context_source == "caller":
-            return req.contexts  # given contexts win (evaluation passes the recording's own)
-        dc = self.data_cfg
-        return neighbor_context(req.histories, dc.context_sectors, dc.context_radius, self.geo.min_step)
-
-    def _features(self, histories: list[np.ndarray], contexts: list[np.ndarray] | None) -> torch.Tensor:
-        """Policy features (A, obs_steps, F); histories of one length are featurised together."""
-        dc = self.data_cfg
-        out = np.empty((len(histories), dc.obs_steps, 5 + dc.context_dim))
-        by_length: dict[int, list[int]] = {}
-        for i, h in enumerate(histories):
-            by_length.setdefault(len(h), []).append(i)
-        for idx in by_length.values():
-            ctx = None if contexts is None else np.stack([contexts[i] for i in idx])
-            out[idx] = history_features(np.stack([histories[i] for i in idx]), ctx, dc.obs_steps, dc.context_dim,
-                                        self.geo.min_step)
-        return torch.as_tensor(out, dtype=torch.float32)
+    def _features(self, req: SceneRequest) -> torch.Tensor:
+        """Policy features (A, obs_steps, F) of a request's agents."""
+        feats = scene_features(req.histories, req.contexts, self.context_source, self.data_cfg, self.geo.min_step)
+        return torch.as_tensor(feats, dtype=torch.float32)
 
     @torch.inference_mode()
     def forecast(self, requests: list[SceneRequest]) -> list[SceneForecast]:
@@ -162,7 +147,7 @@ class Forecaster:
         pc = self.policy.cfg
         hists, feats, noises, scales, counts = [], [], [], [], []
         for req in reqs:
-            f = self._features(req.histories, self._contexts(req))
+            f = self._features(req)
             feats.append(f)
             rows = len(req.histories) * req.num_samples
             gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from model.chunking import indices_by_length
+from model.config import DataConfig
 from model.frames import headings
+from model.policy import history_features
 
 
 def aligned_others(histories: list[np.ndarray], i: int) -> np.ndarray:
@@ -48,3 +51,21 @@ def neighbor_context(histories: list[np.ndarray], n_sectors: int, radius: float,
     onehot = sector[..., None] == np.arange(n_sectors)  # (i, j, T, S)
     out = np.where(onehot, near[..., None], 0.0).max(axis=1)  # (i, T, S)
     return [out[i, t - len(h):] for i, h in enumerate(histories)]
+
+
+def scene_features(histories: list[np.ndarray], contexts: list[np.ndarray] | None, context_source: str,
+                   dc: DataConfig, min_step: float) -> np.ndarray:
+    """Policy features ``(A, obs_steps, 5 + context_dim)`` of the agents of one scene.
+
+    contexts: per agent (T_i, context_dim), or None; given contexts win (evaluation passes the recording's
+    own). Without them the context comes from the other agents, unless ``context_source`` is "caller".
+    Histories of one length are featurised together.
+    """
+    if contexts is None and context_source != "caller":
+        contexts = neighbor_context(histories, dc.context_sectors, dc.context_radius, min_step)
+    out = np.empty((len(histories), dc.obs_steps, 5 + dc.context_dim))
+    for idx in indices_by_length(histories):
+        ctx = None if contexts is None else np.stack([contexts[i] for i in idx])
+        out[idx] = history_features(np.stack([histories[i] for i in idx]), ctx, dc.obs_steps, dc.context_dim,
+                                    min_step)
+    return out

@@ -17,8 +17,7 @@ from model.baselines.store import LoadedBaseline
 from model.chunking import ChunkGeometry
 from model.config import DataConfig
 from model.forecaster import SceneForecast, SceneRequest, check_request
-from model.policy import history_features
-from model.scene import neighbor_context
+from model.scene import scene_features
 
 
 def reach_runtime(loaded, chunk_steps: int):
@@ -67,13 +66,8 @@ class BaselineForecaster:
 
     def features(self, req: SceneRequest) -> torch.Tensor:
         """History features ``(A, obs_steps, 5 + context_dim)`` of a request's agents."""
-        dc = self.data_cfg
-        contexts = req.contexts
-        if contexts is None and self.context_source != "caller":
-            contexts = neighbor_context(req.histories, dc.context_sectors, dc.context_radius, self.geo.min_step)
-        feats = [history_features(h[None], None if contexts is None else contexts[i][None], dc.obs_steps,
-                                  dc.context_dim, self.geo.min_step) for i, h in enumerate(req.histories)]
-        return torch.as_tensor(np.concatenate(feats), dtype=torch.float32)
+        feats = scene_features(req.histories, req.contexts, self.context_source, self.data_cfg, self.geo.min_step)
+        return torch.as_tensor(feats, dtype=torch.float32)
 
     def check(self, req: SceneRequest) -> None:
         """ValueError for a request this model cannot answer."""
