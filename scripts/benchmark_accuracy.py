@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.util
 import json
 import os
 import subprocess
@@ -28,6 +27,7 @@ from tqdm import tqdm
 
 from model.data.splits import SCENES
 from model.evaluate import EvalSpec, forecast_windows, score_windows, test_windows
+from model.loading import load_forecaster
 from model.metrics import constant_velocity, constant_velocity_sampled, multimodality
 
 REPO = Path(__file__).resolve().parent.parent
@@ -78,14 +78,8 @@ BASELINE_KEYS = ("cv", "cvs")  # computed inside every model row's cells
 
 
 def load_model(path: Path):
-    """A checkpoint through model.loading when present (it also knows the baselines), else a Forecaster."""
-    if importlib.util.find_spec("model.loading") is not None:
-        from model.loading import load_forecaster
-
-        return load_forecaster(path)
-    from model.forecaster import Forecaster
-
-    return Forecaster.load(path)
+    """Any fold checkpoint: ours, or a baseline's (by its manifest's kind)."""
+    return load_forecaster(path)
 
 
 def fold_dir(args: argparse.Namespace, row: Row, scene: str) -> Path:
