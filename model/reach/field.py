@@ -2,7 +2,8 @@
 
 ``torch.nn.functional.grid_sample`` stops at 3-D, so the 4-D multilinear interpolation is written by
 hand: 16 corners gathered from the flattened grid, weights from the fractional indices, heading axis
-periodic. Autograd flows through the weights to states and targets.
+periodic. Its coordinate gradient is computed with the value (``_Multilinear4d``); autograd carries it
+on to states and targets.
 """
 
 from __future__ import annotations
