@@ -5,7 +5,7 @@
   (``model.diffusion.sampler.reverse_sample``).
 - ``autoregressive``: Transformer-discrete, a causal Transformer over the codec's tokens.
 - Both use our policy's history features and encoder (``model.diffusion.history``) and train with its
-  loop (``model.diffusion.train.fit``). ``base``: the duck-typed forecaster interface of
+  loop (``model.training_loop.fit``). ``base``: the duck-typed forecaster interface of
   ``model.evaluate``; ``forecasters``, ``store``, ``train``, ``cli``.
 
 Load any checkpoint, ours or a baseline, with ``model.loading.load_forecaster``. Nothing is imported

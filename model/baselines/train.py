@@ -27,8 +27,9 @@ from model.checkpoint import software_version
 from model.config import DataConfig, TrainConfig, to_dict
 from model.data.windows import Windows
 from model.diffusion.history import window_features
-from model.diffusion.train import FitPlan, Split, fit, window_tokens
+from model.diffusion.train import window_tokens
 from model.train import TrainJob, geometry, job_windows
+from model.training_loop import FitPlan, Split, fit
 
 KINDS = (DBC_KIND, AR_KIND)
 
@@ -62,11 +63,15 @@ class BaselineJob:
 
 def _fit(model: nn.Module, train: Split, val: Split, tc: BaselineTrainConfig, min_history: int, desc: str,
          progress: bool) -> dict:
+    """Train ``model`` in place (the epoch of lowest validation loss kept); returns its metrics."""
     plan = FitPlan(tc.epochs, tc.lr, tc.weight_decay, tc.batch_size, tc.max_batches_per_epoch, tc.seed)
-    return fit(model, train, val, plan, min_history, desc, progress)
+    result = fit(model, train, val, plan, min_history, desc, progress)
+    return {"val_loss": result.best["val_loss"], "best_epoch": result.best["epoch"], "epochs": len(result.history),
+            "epoch_seconds": result.epoch_seconds()}
 
 
-def _diffusion_split(w: Windows, dc: DataConfig, max_steps: int) -> Split:
+def diffusion_split(w: Windows, dc: DataConfig, max_steps: int) -> Split:
+    """Diffusion-BC's tensors: features (N, obs, F), displacements (N, max_steps, 2) and their mask (N, max_steps)."""
     disp, mask = future_displacements(w.history, w.future[:, :max_steps], w.future_len, dc.stationary_speed * dc.dt)
     return Split(window_features(w, dc), torch.as_tensor(disp, dtype=torch.float32), torch.as_tensor(mask))
 
@@ -76,7 +81,7 @@ def train_diffusion_bc(job: BaselineJob, source: LoadedModel, train: Windows, va
     dc, chunk = source.data_cfg, source.codec.cfg.chunk_steps
     cfg = dataclasses.replace(job.diffusion, obs_steps=dc.obs_steps, context_dim=dc.context_dim, chunk_steps=chunk,
                               max_steps=(dc.future_steps // chunk) * chunk)
-    tr, va = _diffusion_split(train, dc, cfg.max_steps), _diffusion_split(val, dc, cfg.max_steps)
+    tr, va = diffusion_split(train, dc, cfg.max_steps), diffusion_split(val, dc, cfg.max_steps)
     model = DiffusionBC(cfg)
     model.history.normalizer.fit(torch.as_tensor(tr.feats, dtype=torch.float32))
     model.future_norm.fit(tr.target[tr.mask])

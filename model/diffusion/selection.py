@@ -1,8 +1,7 @@
-"""Picking the policy's epoch on the validation split, and averaging its weights.
+"""Picking the policy's epoch on the validation split (``model.training_loop.fit`` keeps it).
 
 The denoising loss on fixed noise is cheap but only loosely tied to what a caller gets; minADE@K of
 sampled forecasts on the validation windows is the benchmark's own metric (never the test split).
-The EMA of the weights (torch's ``AveragedModel``) is a smoother model than the last step's.
 """
 
 from __future__ import annotations
@@ -11,7 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from model.codec.chunking import ChunkGeometry, decode_tokens
 from model.diffusion.bits import bit2int
@@ -54,27 +52,3 @@ def val_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: Chunk
     tokens = bit2int(bits).numpy()
     traj = decode_tokens(np.repeat(val.history, num_samples, 0), tokens, table, geo)
     return min_ade_fde(traj.reshape(n, num_samples, steps, 2), val.future)
-
-
-def ema_model(policy: ActionPolicy, decay: float) -> AveragedModel | None:
-    """An EMA copy of ``policy`` (call ``update_parameters(policy)`` after each step), or None when decay is 0.
-
-    Buffers (the fitted normaliser) are averaged too; they are constant during training, so they stay equal.
-    """
-    if decay <= 0:
-        return None
-    if not decay < 1:
-        raise ValueError(f"ema_decay must be in [0, 1), got {decay}")
-    return AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
-
-
-def lr_factor(epoch: int, epochs: int, schedule: str, warmup: int) -> float:
-    """Learning-rate multiplier of an epoch: linear warm-up over ``warmup`` epochs, then cosine or constant."""
-    if epoch < warmup:
-        return (epoch + 1) / (warmup + 1)
-    if schedule == "constant":
-        return 1.0
-    if schedule == "cosine":
-        span = max(epochs - warmup, 1)
-        return 0.5 * (1.0 + float(np.cos(np.pi * (epoch - warmup) / span)))
-    raise ValueError(f"lr_schedule must be 'cosine' or 'constant', got {schedule!r}")

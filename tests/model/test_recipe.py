@@ -12,11 +12,12 @@ from model.config import DataConfig, TrainConfig
 from model.data.augment import augment_recordings, transform_recording
 from model.data.synthetic import synthetic_recordings
 from model.data.windows import make_windows
-from model.diffusion.selection import ValSet, lr_factor, val_min_ade
+from model.diffusion.selection import ValSet, val_min_ade
 from model.diffusion.train import policy_split, train_policy
 from model.instants import instants, request_windows
 from model.scene import neighbor_context, scene_features
 from model.train import TrainJob, job_windows
+from model.training_loop import lr_factor
 
 DC = DataConfig()
 
