@@ -38,6 +38,7 @@ from model.data.splits import SCENES
 from model.evaluate import EvalSpec, forecast_instants, scene_instants, score_windows
 from model.loading import load_forecaster
 from model.metrics import constant_velocity, constant_velocity_sampled, multimodality
+from model.reports.accuracy import Report, draw_figures, markdown
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "scripts" / "results"
@@ -239,8 +240,6 @@ def evaluate_rows(args: argparse.Namespace, rows: list[Row], cache_path: Path) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    import accuracy_report  # scripts/accuracy_report.py, beside this file
-
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.time()
@@ -253,11 +252,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.train:
         train_missing(args, model_rows)
     cache, missing = evaluate_rows(args, model_rows, out / "accuracy.json")
-    report = accuracy_report.Report(args=args, rows=selected, model_rows=model_rows, cache=cache, missing=missing,
+    report = Report(args=args, rows=selected, model_rows=model_rows, cache=cache, missing=missing,
                                     cell_key=cell_key, seconds=0.0, argv=sys.argv[1:] if argv is None else argv)
-    figures = accuracy_report.draw_figures(report, out, example_model=_example_model(args, selected))
+    figures = draw_figures(report, out, example_model=_example_model(args, selected))
     report.seconds = time.time() - t0
-    text = accuracy_report.markdown(report, figures)
+    text = markdown(report, figures)
     (out / "accuracy.md").write_text(text)
     print(text)
     return 0

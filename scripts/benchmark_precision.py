@@ -28,12 +28,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from model.diffusion.inference import InferencePolicy  # noqa: E402
-from model.evaluate import EvalSpec, test_windows  # noqa: E402
-from model.forecaster import DEFAULT_CHECKPOINT, Forecaster, SceneRequest  # noqa: E402
-from model.metrics import min_ade_fde  # noqa: E402
+from model.diffusion.inference import InferencePolicy
+from model.evaluate import EvalSpec, test_windows
+from model.forecaster import DEFAULT_CHECKPOINT, Forecaster, SceneRequest
+from model.metrics import min_ade_fde
 
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 BAR = {"ade": 0.003, "fde": 0.003, "feasibility": 0.002}

@@ -18,7 +18,7 @@ torch.profiler's top ops for 1 and 64 agents guided (the first and last variants
         [--threads 2] [--rounds 20] [--rounds-large 5] [--profile] [--checkpoint DIR] \
         [--json scripts/results/speed.json] [--md scripts/results/speed.md]
 
-Writes the JSON, speed.md and speed_roofline.png (scripts/speed_report.py renders them; ``--report
+Writes the JSON, speed.md and speed_roofline.png (model/reports/speed.py renders them; ``--report
 JSON`` re-renders a saved run). ``--models NAME=DIR ...`` times 64 x 20 for more checkpoints (fp32
 module path, with ``--accuracy-json`` rows ``{"model", "ade", "fde"}`` beside them). About 5 minutes
 with the defaults on the idle 2-core machine, compilation included.
@@ -40,13 +40,9 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(1, str(Path(__file__).resolve().parents[1]))
-
-from speed_report import render  # noqa: E402
-
-from model.diffusion.inference import InferencePolicy  # noqa: E402
-from model.forecaster import DEFAULT_CHECKPOINT, Forecaster, SceneRequest  # noqa: E402
+from model.diffusion.inference import InferencePolicy
+from model.forecaster import DEFAULT_CHECKPOINT, Forecaster, SceneRequest
+from model.reports.speed import render
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SAMPLES, TOKENS = 20, 3

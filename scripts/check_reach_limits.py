@@ -13,19 +13,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from model.config import ReachConfig  # noqa: E402
-from model.reach.field import ReachField  # noqa: E402
-from model.reach.guidance import select_sets, transition_values  # noqa: E402
-from model.reach.solver import (  # noqa: E402
+from model.config import ReachConfig
+from model.reach.field import ReachField
+from model.reach.guidance import select_sets, transition_values
+from model.reach.solver import (
     assemble_cache,
     build_cache,
     load_cache,

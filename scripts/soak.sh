@@ -61,9 +61,11 @@ mkdir -p "$(dirname "$CSV")"
 set +e
 "$PYTHON" - "$SERVER_PID" "http://127.0.0.1:$PORT" "$DURATION" "$CONCURRENCY" "$CSV" "$WARMUP" \
   "$BURST" "$BURST_EVERY" "$MAX_GROWTH_PCT" <<'PY'
-import asyncio, collections, csv, json, random, sys, time
+import asyncio, collections, csv, json, os, random, sys, time
 
 import httpx
+
+from service.testing import proc_status, wait_ready  # the repository root is the working directory
 
 pid, url = int(sys.argv[1]), sys.argv[2]
 duration, clients, csv_path, warmup = float(sys.argv[3]), int(sys.argv[4]), sys.argv[5], float(sys.argv[6])
@@ -74,20 +76,7 @@ overload = {"bursting": False}  # a 503 is expected only while a burst fills the
 
 
 def rss_kb() -> int:
-    with open(f"/proc/{pid}/status") as handle:
-        return next(int(line.split()[1]) for line in handle if line.startswith("VmRSS"))
-
-
-def wait_ready(timeout_s: float = 300.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(url + "/readyz", timeout=2).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.2)
-    sys.exit(f"server not ready after {timeout_s} s")
+    return proc_status(pid)["VmRSS"]
 
 
 def forecast(rng: random.Random) -> dict:
@@ -158,7 +147,10 @@ async def sampler(writer, started: float, deadline: float, samples: list) -> Non
 
 
 async def main() -> list:
-    wait_ready()
+    try:
+        wait_ready(url, 300.0, lambda: os.path.exists(f"/proc/{pid}"), "the server exited")
+    except (RuntimeError, TimeoutError) as exc:
+        sys.exit(str(exc))
     limits = httpx.Limits(max_connections=clients + burst + 4)
     samples: list = []
     with open(csv_path, "w", newline="") as handle:

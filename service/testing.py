@@ -8,7 +8,8 @@ The app never imports this module (tests/service/test_layering.py checks); it ho
   (``SchemaCheck``): one that does not match becomes a 500 naming the mismatch, so the test that got it fails.
 - ``ServeProcess``: ``python -m service.cli serve`` as a child process, for what needs a process of its own
   (signals, exit codes, startup failures, logs, resident memory from /proc/PID/status, benchmarks).
-- ``walking_scene``: a request's agents for benchmarks.
+- ``walking_scene``: a request's agents for benchmarks; ``wait_ready``: the readiness poll of all of them
+  (scripts/soak.sh uses it for the server it starts itself).
 
     with LiveServer(Settings(checkpoint=path), grpc_port=0) as server:
         httpx.get(server.url + "/readyz"); grpc.insecure_channel(server.grpc_target)
@@ -43,11 +44,14 @@ READY_TIMEOUT_S = 120.0  # torch import, checkpoint load and warm-up on a busy 2
 JSON_TYPES = ("application/json", PROBLEM_JSON)
 
 
-def _wait_ready(url: str, timeout_s: float, alive: Any, died: str) -> None:
-    """Poll ``url/readyz`` until 200; RuntimeError once ``alive()`` is false, TimeoutError after ``timeout_s``."""
+def wait_ready(url: str, timeout_s: float = READY_TIMEOUT_S, alive: Any = None, died: str = "server exited") -> None:
+    """Poll ``url/readyz`` until 200; RuntimeError once ``alive()`` is false, TimeoutError after ``timeout_s``.
+
+    ``alive``: None for a server this process cannot watch (``LiveServer`` and ``ServeProcess`` pass theirs).
+    """
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if not alive():
+        if alive is not None and not alive():
             raise RuntimeError(died)
         try:
             if httpx.get(url + "/readyz", timeout=2.0).status_code == 200:
@@ -173,7 +177,7 @@ class LiveServer:
     def start(self) -> LiveServer:
         self._thread.start()
         try:
-            _wait_ready(self.url, self.ready_timeout_s, self._thread.is_alive,
+            wait_ready(self.url, self.ready_timeout_s, self._thread.is_alive,
                         "the server stopped during startup (see its log)")
         except TimeoutError:
             self.stop()
@@ -254,7 +258,7 @@ class ServeProcess:
 
     def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> ServeProcess:
         try:
-            _wait_ready(self.url, timeout_s, lambda: self.proc.poll() is None, "server exited")
+            wait_ready(self.url, timeout_s, lambda: self.proc.poll() is None, "server exited")
         except RuntimeError:
             raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.logs()}") from None
         except TimeoutError as exc:
