@@ -23,6 +23,29 @@ from model.diffusion.denoiser import MLPDenoiser, TransformerDenoiser
 from model.diffusion.policy import ActionPolicy
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # one per model.config.PRECISIONS
+EXACT_ROWS = 8  # batches up to this size run unpadded; above it, rounded up to a quarter-octave bucket
+
+
+def bucket_rows(n: int) -> int:
+    """The batch size that ``n`` rows are padded to on the reduced-precision path: ``n`` itself up to
+    ``EXACT_ROWS``, else the smallest of 2**e * {1, 1.25, 1.5, 1.75} that holds them (at most 25% more rows).
+
+    Why: oneDNN keeps a JIT kernel (and its memory) for every matrix shape it meets in bf16, and does not
+    give that memory back. Row counts straight from the requests made the process grow without bound
+    (+650 MB after 300 random batches on the shipped model, scripts/results/reliability.md); a few dozen
+    buckets bound it.
+    """
+    if n <= EXACT_ROWS:
+        return n
+    top = 1 << (n - 1).bit_length()  # the power of two at or above n
+    return next(b for b in (top // 2 + top // 8 * q for q in range(1, 5)) if b >= n)
+
+
+def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
+    """x (B, ...) with zero rows appended up to ``rows``."""
+    if rows == x.shape[0]:
+        return x
+    return torch.cat([x, x.new_zeros((rows - x.shape[0], *x.shape[1:]))])
 
 
 def precision_dtype(precision: str) -> torch.dtype:
@@ -60,13 +83,20 @@ class InferencePolicy:
 
     def encode_history(self, feats: torch.Tensor) -> torch.Tensor:
         """History encoding ``(B, d_model)`` fp32 of features ``(B, obs_steps, F)`` fp32."""
-        return self.history_encoder(self.history.masked_input(feats).to(self.dtype)).float()
+        x = self.history.masked_input(feats).to(self.dtype)
+        if self.dtype == torch.float32:
+            return self.history_encoder(x).float()
+        return self.history_encoder(_pad_rows(x, bucket_rows(x.shape[0])))[:x.shape[0]].float()
 
     def denoise(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """As ``ActionPolicy.denoise`` without a padding mask: cond (B, d), a_k (B, tau, n_bits), k (B,)."""
-        if self.compiled and a_k.shape[0] == 1:  # batch 1 would need a graph of its own: pad to 2
+        b = a_k.shape[0]
+        if self.compiled and b == 1:  # batch 1 would need a graph of its own: pad to 2
             return self._network(cond.expand(2, -1), a_k.expand(2, -1, -1), k.expand(2))[:1]
-        return self._network(cond, a_k, k)
+        rows = b if self.dtype == torch.float32 else bucket_rows(b)  # rows are independent: padding is inert
+        if rows == b:
+            return self._network(cond, a_k, k)
+        return self._network(_pad_rows(cond, rows), _pad_rows(a_k, rows), _pad_rows(k, rows))[:b]
 
     def warm_up(self, max_tokens: int) -> None:
         """Compile (when compiled) every graph a request can need: tau = 1 and tau >= 2, any batch."""

@@ -6,9 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from model.config import PRECISIONS
-from model.diffusion.inference import DTYPES, InferencePolicy, transformer_forward
+from model.diffusion.inference import DTYPES, EXACT_ROWS, InferencePolicy, bucket_rows, transformer_forward
 from model.forecaster import Forecaster, SceneRequest
 
 
@@ -73,3 +74,45 @@ def test_bf16_forecast_does_not_depend_on_the_batch(tiny_checkpoint):
     together = fc.forecast([b, a])[1]
     np.testing.assert_array_equal(alone.tokens, together.tokens)
     np.testing.assert_array_equal(alone.trajectories, together.trajectories)
+
+
+def test_bucket_rows_holds_every_row_with_at_most_a_quarter_more():
+    sizes = range(1, 40_000)
+    buckets = [bucket_rows(n) for n in sizes]
+    assert all(b == n for n, b in zip(sizes, buckets) if n <= EXACT_ROWS)
+    assert all(n <= b <= 1.25 * n for n, b in zip(sizes, buckets))
+    assert buckets == sorted(buckets) and len(set(buckets)) < 64  # a few dozen shapes for any traffic
+
+
+class _MatmulRows(TorchDispatchMode):
+    """Records the row count of every bf16 matrix product the real network runs."""
+
+    def __init__(self):
+        super().__init__()
+        self.rows = set()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        inputs = {torch.ops.aten.linear: 0, torch.ops.aten.addmm: 1, torch.ops.aten.mm: 0}
+        if func.overloadpacket in inputs and args[inputs[func.overloadpacket]].dtype == torch.bfloat16:
+            mat = args[inputs[func.overloadpacket]]
+            self.rows.add(mat.reshape(-1, mat.shape[-1]).shape[0])
+        return func(*args, **(kwargs or {}))
+
+
+def test_bf16_network_sees_bucketed_row_counts_and_the_same_answer(tiny_forecaster):
+    # oneDNN keeps memory per bf16 matrix shape; requests of every size must reach it as a few shapes.
+    policy = tiny_forecaster.policy
+    net = InferencePolicy(policy, "bf16")
+    cond, a_k, k = _inputs(policy, 300, 2)
+    feats = torch.randn(300, policy.cfg.obs_steps, 5 + policy.cfg.context_dim)
+    recorder = _MatmulRows()
+    with torch.inference_mode(), recorder:
+        for b in range(1, 301):
+            net.denoise(cond[:b], a_k[:b], k[:b])
+            net.encode_history(feats[:b])
+    # 8 exact sizes and 4 buckets per octave from 9 to 300 rows (29 in all), each in at most 3 row layouts
+    assert recorder.rows and len(recorder.rows) <= 3 * 29
+    with torch.inference_mode():  # padding rows never change the real ones
+        whole = net.denoise(cond, a_k, k)
+        for b in (9, 33, 130):
+            torch.testing.assert_close(net.denoise(cond[:b], a_k[:b], k[:b]), whole[:b], atol=2e-2, rtol=0)
