@@ -51,6 +51,11 @@ _OURS = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.
          "--max-batches 300 --policy-epochs 8 --beam 1 --threads 2")  # trains every missing fold of {out}
 # The measured recipe options on the same budget (scripts/results/accuracy.md).
 _NEW = _OURS + " --train-context request --augment-copies 1 --select-by val_min_ade --ema-decay 0.995"
+# The new recipe on about four times the policy steps (16 epochs of at most 600 batches, early stop after 5
+# without a better val minADE, one warm-up epoch) and the default codec epochs: about 15 minutes a fold.
+_LONG = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.sh {data} {out} --codec-epochs 40 "
+         "--max-batches 600 --policy-epochs 16 --patience 5 --lr-warmup-epochs 1 --beam 1 --threads 2 "
+         "--train-context request --augment-copies 1 --select-by val_min_ade --ema-decay 0.995")
 REP_DRAW = 200  # M of the representatives' rows: 20 representatives of 200 drawn samples
 _MLP = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds/{scene} {fold}.tmp && {py} -m model.cli.main "
         "train --data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --denoiser mlp --policy-epochs 8 "
@@ -90,12 +95,17 @@ ROWS = (
     Row("ours_rep", f"ours (full), DDIM-5, 20 representatives of {REP_DRAW} (selection from M samples)", "folds",
         1.0, _OURS, ddim_steps=5, draw=REP_DRAW),
     Row("new_ddim", "new recipe (full), DDIM-5", "folds_new", 1.0, _NEW, ddim_steps=5),
+    Row("new_ng_ddim", "new recipe, no guidance, DDIM-5", "folds_new", 0.0, _NEW, ddim_steps=5),
+    Row("long_ddim", "new recipe, 4x steps (full), DDIM-5", "folds_long", 1.0, _LONG, ddim_steps=5),
+    Row("long_ng_ddim", "new recipe, 4x steps, no guidance, DDIM-5", "folds_long", 0.0, _LONG, ddim_steps=5),
+    Row("long_rep", f"new recipe, 4x steps (full), DDIM-5, 20 representatives of {REP_DRAW} (selection from M "
+        "samples)", "folds_long", 1.0, _LONG, ddim_steps=5, draw=REP_DRAW),
     Row("new_rep", f"new recipe (full), DDIM-5, 20 representatives of {REP_DRAW} (selection from M samples)",
         "folds_new", 1.0, _NEW, ddim_steps=5, draw=REP_DRAW),
 )
 BY_KEY = {r.key: r for r in ROWS}
 BASELINE_KEYS = ("cv", "cvs")  # computed inside every model row's cells
-EXAMPLE_ROWS = ("new_ddim", "ours_ddim", "ours")  # whose samples the example figure shows, first selected
+EXAMPLE_ROWS = ("long_ddim", "new_ddim", "ours_ddim", "ours")  # whose samples the example figure shows, first selected
 
 
 def load_model(path: Path):
