@@ -12,7 +12,8 @@ HTTP API would answer becomes a gRPC status with google.rpc details (``status_of
 
 A call that its client cancels, or whose deadline passes, is dropped before the model computes it: each call
 gets a ``CancelToken`` that its done-callback cancels (reason ``grpc_cancelled``), and the caller's deadline
-caps the batcher's (reason ``deadline``); both are counted in ``reachcast_cancelled_total``.
+caps the batcher's (reason ``deadline``); both are counted in ``reachcast_cancelled_total``. Slow and
+excess connections are bounded by the HTTP port's settings, through grpc core (``connection_options``).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from service.metrics import LATENCY_BUCKETS
 from service.model_service import ModelService, draw_seed
 from service.proto import reachcast_pb2 as pb
 from service.proto import reachcast_pb2_grpc as pb_grpc
+from service.settings import Settings
 
 logger = logging.getLogger("reachcast.grpc")
 T = TypeVar("T")
@@ -275,6 +277,31 @@ def _address(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
 
 
+def connection_options(s: Settings) -> list[tuple[str, int]]:
+    """grpc core's counterparts of the HTTP port's slow-client bounds, from the same settings.
+
+    The HTTP port answers 408 / 503 itself (``service.http_server``); here grpc core enforces them on the
+    HTTP/2 connection, with GOAWAY or a closed socket, and nothing is counted in the metrics.
+    """
+    timeout_ms = round(s.client_timeout_s * 1000)
+    return [
+        # a connection must send its HTTP/2 preface and SETTINGS within client_timeout_s, as an HTTP head must
+        ("grpc.server_handshake_timeout_ms", timeout_ms),
+        # one with no call open for client_timeout_s gets GOAWAY (a client reconnects for its next call)
+        ("grpc.max_connection_idle_ms", timeout_ms),
+        # one with calls open is pinged every client_timeout_s; a peer that does not answer a ping within
+        # client_timeout_s (gone, or not reading its socket) is cut, and its calls cancelled
+        ("grpc.keepalive_time_ms", timeout_ms),
+        ("grpc.http2.ping_timeout_ms", timeout_ms),  # the wait for the ack that grpc core 1.86 honours
+        ("grpc.keepalive_timeout_ms", timeout_ms),  # the documented name of that wait (1.86 ignores it here)
+        ("grpc.http2.max_pings_without_data", 0),  # keep pinging a quiet Stream session (0: no limit)
+        # a connection accepted while max_connections are open on this port is closed at once
+        ("grpc.max_allowed_incoming_connections", s.max_connections),
+        # calls one connection may have open at once: what the queue and the stream sessions can hold
+        ("grpc.max_concurrent_streams", s.max_queue + s.max_streams),
+    ]
+
+
 class GrpcFrontend:
     """A started gRPC server on ``port``; ``follow(warm_up_task)`` turns health SERVING once warm-up is done."""
 
@@ -292,7 +319,8 @@ class GrpcFrontend:
         s = svc.settings
         metrics = _CallMetrics(svc)
         options = [("grpc.max_receive_message_length", s.max_body_bytes),  # the gRPC side of the 413
-                   ("grpc.so_reuseport", 0)]  # a port already taken must fail, not be silently shared
+                   ("grpc.so_reuseport", 0),  # a port already taken must fail, not be silently shared
+                   *connection_options(s)]
         server = grpc.aio.server(interceptors=[BearerAuth(s.api_key, metrics)] if s.api_key else [],
                                  options=options)
         pb_grpc.add_ReachcastServicer_to_server(ReachcastServicer(svc, metrics, streams), server)

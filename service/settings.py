@@ -41,9 +41,10 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(30.0, gt=0, description="deadline of a request, queue and compute together")
     retry_after_s: int = Field(1, gt=0, description="the Retry-After header (seconds) sent with every 503")
     client_timeout_s: float = Field(10.0, gt=0, description="a request's head and body must arrive within this "
-                                    "(from its first byte); else 408 and the connection is closed")
+                                    "(from its first byte); else 408 and the connection is closed; on the gRPC "
+                                    "port it bounds the HTTP/2 handshake, a connection's idle time and a ping's answer")
     max_connections: int = Field(512, gt=0, description="open HTTP connections; a request on a connection "
-                                 "accepted past this gets 503")
+                                 "accepted past this gets 503; the gRPC port closes one past as many at once")
     warmup: bool = Field(True, description="run one forecast at startup before /readyz turns ready")
     max_streams: int = Field(32, gt=0, description="open /v1/stream sessions (WebSocket and gRPC together); "
                              "one more is closed with 1013")
