@@ -1,0 +1,176 @@
+"""minADE/minFDE@20 against M and against the way the 20 are chosen, from one pool of samples per agent.
+
+For every test instant one request (``model.evaluate.forecast_instants``: every visible pedestrian, the
+context computed by the Forecaster, a seed per request from the base seed) draws a pool of ``--pool``
+i.i.d. samples per agent. The first M of a pool are an i.i.d. draw of M, so every M of ``--draws`` and
+every selection method is scored on the same samples without drawing again:
+
+- ``i.i.d.``: the first 20 (what ``draw = 20`` returns);
+- ``k-medoids``: ``model.representatives`` on the M (what ``draw = M`` returns today);
+- ``k-medoids, feasible``: the same on the M samples the reachable sets call feasible (feasibility >= 0.5),
+  when at least 20 are; else on all M.
+
+The selection never sees the ground truth. Checkpoints: one per scene (``--folds DIR``: leave-one-scene-out,
+so the scene is unseen). The latency of each M is measured by ``scripts/benchmark_draw.py``; compute grows
+about linearly in M.
+
+    python scripts/benchmark_selection.py --data-dir ../shared/data/eth_ucy --folds runs/folds_long \\
+        [--scenes eth hotel] [--pool 1000] [--draws 20 50 100 200 500 1000] [--max-instants 100] [--seeds 0 1 2]
+
+Writes ``scripts/results/selection.json``, ``selection.md`` and ``selection_minfde.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.data.splits import SCENES
+from model.evaluate import EvalSpec, forecast_instants, scene_instants
+from model.loading import load_forecaster
+from model.metrics import min_ade_fde, multimodality
+from model.representatives import representatives
+
+RESULTS = Path(__file__).resolve().parent / "results"
+K = 20
+FEASIBLE = 0.5  # a sample counts as feasible at or above this reachability feasibility
+
+
+def choose(method: str, traj: np.ndarray, feas: np.ndarray | None) -> np.ndarray:
+    """Indices (K,) of the K samples ``method`` keeps out of one agent's M (M, T, 2)."""
+    if method == "i.i.d.":
+        return np.arange(K)
+    if method == "k-medoids, feasible" and feas is not None:
+        ok = np.nonzero(feas >= FEASIBLE)[0]
+        if len(ok) >= K:
+            return ok[representatives(traj[ok], K)[0]]
+    return representatives(traj, K)[0]
+
+
+METHODS = ("i.i.d.", "k-medoids", "k-medoids, feasible")
+
+
+def pools(fc, scene: str, args: argparse.Namespace, seed: int):
+    """(truth (N, T, 2), pool trajectories (N, P, T, 2), pool feasibility (N, P) or None) of a scene."""
+    spec = EvalSpec(future_steps=args.future_steps, num_samples=args.pool, seed=seed, max_instants=args.max_instants,
+                    batch_agents=max(1, 256 * K // args.pool))
+    w, samples, feas = forecast_instants(fc, scene_instants(fc, args.data_dir, scene, spec), spec, progress=True)
+    return w.future[:, :args.future_steps], samples, feas
+
+
+def score(truth: np.ndarray, traj: np.ndarray, feas: np.ndarray | None, method: str, m: int, seed: int) -> dict:
+    picks = np.stack([choose(method, t[:m], None if feas is None else f[:m])
+                      for t, f in zip(traj, feas if feas is not None else [None] * len(traj))])
+    rows = np.arange(len(traj))[:, None]
+    chosen = traj[rows, picks]
+    ade, fde = min_ade_fde(chosen, truth)
+    return {"ade": ade, "fde": fde, "multimodality": multimodality(chosen, np.random.default_rng(seed)),
+            "sample_feasibility": None if feas is None else float(feas[rows, picks].mean())}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data-dir", required=True, help="ETH/UCY root (<scene>/<split>/*.txt)")
+    parser.add_argument("--folds", required=True, help="folder of leave-one-scene-out checkpoints (<scene>/)")
+    parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
+    parser.add_argument("--pool", type=int, default=1000, help="i.i.d. samples drawn per agent")
+    parser.add_argument("--draws", type=int, nargs="+", default=[20, 50, 100, 200, 500, 1000])
+    parser.add_argument("--max-instants", type=int, default=100, help="evenly spaced test instants per scene")
+    parser.add_argument("--future-steps", type=int, default=12)
+    parser.add_argument("--ddim-steps", type=int, default=5, help="0: the checkpoint's sampler")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out-dir", default=str(RESULTS))
+    args = parser.parse_args()
+    if max(args.draws) > args.pool or min(args.draws) < K:
+        parser.error(f"--draws must lie in [{K}, --pool]")
+    torch.set_num_threads(args.threads)
+    started = time.time()
+    cells: dict[str, dict] = {}
+    for scene in args.scenes:
+        fc = load_forecaster(Path(args.folds) / scene)
+        fc.ddim_steps = args.ddim_steps or None
+        for seed in args.seeds:
+            truth, traj, feas = pools(fc, scene, args, seed)
+            for m in args.draws:
+                for method in METHODS:
+                    if (method == "i.i.d.") != (m == K):  # at M = K every selection keeps all K
+                        continue
+                    cells[f"{scene}|{method}|M={m}|seed={seed}"] = score(truth, traj, feas, method, m, seed)
+            print(f"{scene} seed {seed}: " + ", ".join(f"{k.split('|', 1)[1]} {v['ade']:.3f}/{v['fde']:.3f}"
+                                                      for k, v in cells.items() if k.startswith(f"{scene}|")
+                                                      and k.endswith(f"seed={seed}")), flush=True)
+    rows = []
+    for method in METHODS:
+        for m in ([K] if method == "i.i.d." else [d for d in args.draws if d > K]):
+            per_scene = {}
+            for scene in args.scenes:
+                got = [cells[f"{scene}|{method}|M={m}|seed={s}"] for s in args.seeds]
+                per_scene[scene] = {k: None if got[0][k] is None else float(np.mean([g[k] for g in got]))
+                                    for k in got[0]}
+            mean = {k: None if any(v[k] is None for v in per_scene.values())
+                    else float(np.mean([v[k] for v in per_scene.values()])) for k in ("ade", "fde", "multimodality",
+                                                                                       "sample_feasibility")}
+            rows.append({"method": method, "M": m, "per_scene": per_scene, "average": mean})
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    hashes = {s: json.loads((Path(args.folds) / s / "manifest.json").read_text())["bundle_sha256"][:16]
+              for s in args.scenes}
+    meta = {"command": shlex.join(["python", *sys.argv]), "commit": commit, "bundles": hashes,
+            "machine": f"{platform.machine()}, {args.threads} torch threads",
+            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seconds": round(time.time() - started)}
+    out = Path(args.out_dir)
+    (out / "selection.json").write_text(json.dumps({**meta, "rows": rows, "cells": cells}, indent=1))
+    lines = ["# minADE/minFDE@20 against M and the selection of the 20 (generated)", "",
+             f"`{meta['command']}`  ",
+             f"Commit {commit}, {meta['machine']}, {meta['date']}, {meta['seconds']} s. Fold bundles {hashes}. "
+             f"8→{args.future_steps}, the service path, at most {args.max_instants} evenly spaced test instants per "
+             f"scene, a pool of {args.pool} i.i.d. samples per agent (DDIM-{args.ddim_steps}, the fold's default "
+             f"guidance), mean over base seeds {args.seeds}. Rows with M > 20 are selection from M samples.", "",
+             "| selection | M | " + " | ".join(args.scenes) + " | average | multimodality | sample feasibility |",
+             "|---|---|" + "---|" * (len(args.scenes) + 3)]
+    for r in rows:
+        cellv = " | ".join(f"{r['per_scene'][s]['ade']:.3f}/{r['per_scene'][s]['fde']:.3f}" for s in args.scenes)
+        a = r["average"]
+        feas = "n/a" if a["sample_feasibility"] is None else f"{a['sample_feasibility']:.3f}"
+        lines.append(f"| {r['method']} | {r['M']} | {cellv} | {a['ade']:.3f}/{a['fde']:.3f} | "
+                     f"{a['multimodality']:.2f} | {feas} |")
+    figure = _figure(rows, out / "selection_minfde.png")
+    if figure:
+        lines += ["", f"![minFDE@20 against M]({figure})"]
+    (out / "selection.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+def _figure(rows: list[dict], path: Path) -> str | None:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # the figure is optional; the table is the result
+        return None
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for method in METHODS[1:]:
+        pts = [(r["M"], r["average"]["fde"]) for r in rows if r["method"] == method]
+        ax.plot(*zip(*pts), marker="o", label=method)
+    iid = next(r for r in rows if r["method"] == "i.i.d.")
+    ax.axhline(iid["average"]["fde"], color="gray", ls="--", label="20 i.i.d.")
+    ax.set(xscale="log", xlabel="M (samples drawn per agent)", ylabel="minFDE@20 (m), scene average")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path.name
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
