@@ -11,6 +11,7 @@ the service returns; the torch path is differentiable and feeds reachability gui
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,13 +186,79 @@ def decode_soft(frame: tuple[np.ndarray, np.ndarray, np.ndarray], chunks_rel: to
     the atan2 of the last displacement, blended with the previous heading by a smooth gate on its
     length, so gradients stay finite.
     """
+    return _soft_chain(frame, chunks_rel, geo)[0]
+
+
+def decode_soft_and_vjp(frame: tuple[np.ndarray, np.ndarray, np.ndarray], chunks_rel: torch.Tensor,
+                        geo: ChunkGeometry) -> tuple[torch.Tensor, Callable[[torch.Tensor], torch.Tensor]]:
+    """``decode_soft`` and its vector-Jacobian product by hand: points (B, k*c, 2) and
+    ``vjp(grad_points (B, k*c, 2)) -> grad_chunks (B, k, c, 2)``, autograd's derivatives without a graph.
+
+    The chain is walked back chunk by chunk: each chunk's points depend on its frame (origin, heading,
+    scale), and the next frame on its last two points.
+    """
+    points, tape = _soft_chain(frame, chunks_rel, geo)
+    c = chunks_rel.shape[2]
+    slope = 1.0 / (0.25 * geo.min_step + 1e-9)
+
+    def vjp(grad_points: torch.Tensor) -> torch.Tensor:
+        grads = []
+        g_o = g_h = g_s = None  # gradients of the frame the chunk after this one starts from
+        for j in range(len(tape) - 1, -1, -1):
+            step = tape[j]
+            gw = grad_points[:, j * c:(j + 1) * c]
+            if g_o is not None:
+                # origin' = last point; scale' = clamp(length); heading' = h + gate(length) * wrap(atan2(d) - h)
+                g_len = g_s * (step.length >= geo.scale_floor) + g_h * step.delta * step.gate * (1 - step.gate) * slope
+                g_new = g_h * step.gate
+                dxe, dy = step.d[:, 0] + 1e-12, step.d[:, 1]
+                den = dxe * dxe + dy * dy
+                g_d = step.d * (g_len / step.length)[:, None] + (g_new / den)[:, None] * torch.stack([-dy, dxe], 1)
+                last = (g_o + g_d)[:, None]
+                if c >= 2:
+                    gw = gw + torch.cat([gw.new_zeros(gw.shape[0], c - 2, 2), -g_d[:, None], last], 1)
+                else:
+                    gw = gw + last
+                g_h_prev = g_h * (1 - step.gate)
+            # world = R(h) (chunk * s) + o
+            cos, sin = step.cos, step.sin
+            gx, gy = gw[..., 0], gw[..., 1]
+            g_rel = torch.stack([cos * gx + sin * gy, cos * gy - sin * gx], -1)
+            g_h = (gy * step.rotated[..., 0] - gx * step.rotated[..., 1]).sum(1)
+            if g_o is not None:
+                g_h = g_h + g_h_prev
+            g_o = gw.sum(1)
+            if c < 2 and j < len(tape) - 1:
+                g_o = g_o - g_d
+            g_s = (g_rel * chunks_rel[:, j]).sum((1, 2))
+            grads.append(g_rel * step.scale[:, None, None])
+        return torch.stack(grads[::-1], 1)
+
+    return points, vjp
+
+
+@dataclass(frozen=True)
+class _ChainStep:
+    """What ``decode_soft_and_vjp`` keeps of one chunk for the way back."""
+
+    scale: torch.Tensor  # (B,) the chunk's scale s
+    cos: torch.Tensor  # (B, 1) cos of its heading
+    sin: torch.Tensor  # (B, 1)
+    rotated: torch.Tensor  # (B, c, 2) R(h) (chunk * s): its points relative to its origin
+    d: torch.Tensor  # (B, 2) its last displacement
+    length: torch.Tensor  # (B,) |d| (softened)
+    gate: torch.Tensor  # (B,) how much of the new heading is taken
+    delta: torch.Tensor  # (B,) wrapped new heading - old heading
+
+
+def _soft_chain(frame, chunks_rel: torch.Tensor, geo: ChunkGeometry) -> tuple[torch.Tensor, list[_ChainStep]]:
     o, h, s = (torch.as_tensor(a, dtype=chunks_rel.dtype) for a in frame)
-    out = []
+    out, tape = [], []
     for j in range(chunks_rel.shape[1]):
         rel = chunks_rel[:, j] * s[:, None, None]
         cos, sin = torch.cos(h)[:, None], torch.sin(h)[:, None]
-        world = torch.stack([cos * rel[..., 0] - sin * rel[..., 1], sin * rel[..., 0] + cos * rel[..., 1]], -1)
-        world = world + o[:, None]
+        rotated = torch.stack([cos * rel[..., 0] - sin * rel[..., 1], sin * rel[..., 0] + cos * rel[..., 1]], -1)
+        world = rotated + o[:, None]
         out.append(world)
         prev = torch.cat([o[:, None], world], 1)
         d = prev[:, -1] - prev[:, -2]
@@ -199,6 +266,7 @@ def decode_soft(frame: tuple[np.ndarray, np.ndarray, np.ndarray], chunks_rel: to
         gate = torch.sigmoid((length - geo.min_step) / (0.25 * geo.min_step + 1e-9))
         new_h = torch.atan2(d[:, 1], d[:, 0] + 1e-12)
         delta = wrap_angle(new_h - h)
+        tape.append(_ChainStep(s, cos, sin, rotated, d, length, gate, delta))
         h = h + gate * delta
         o, s = world[:, -1], torch.clamp(length, min=geo.scale_floor)
-    return torch.cat(out, 1)
+    return torch.cat(out, 1), tape

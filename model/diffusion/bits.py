@@ -44,3 +44,15 @@ def code_log_probs(bits: torch.Tensor, temperature: float = 0.5) -> torch.Tensor
     # sum_j [p_j log s(x_j) + (1 - p_j) log s(-x_j)] = x @ p + sum_j log s(-x_j), as log s(x) - log s(-x) = x:
     # one matmul instead of two (guidance calls this on every guided step).
     return x @ patterns.T + torch.nn.functional.logsigmoid(-x).sum(-1, keepdim=True)
+
+
+def code_probs_vjp(bits: torch.Tensor, temperature: float, probs: torch.Tensor,
+                   grad_probs: torch.Tensor) -> torch.Tensor:
+    """The gradient of ``(grad_probs * probs).sum()`` w.r.t. bits (..., n_bits), by hand, where
+    ``probs = code_log_probs(bits, temperature).exp()`` (..., 2**n_bits) and grad_probs has its shape.
+
+    d log p_c / d x_j = pattern_cj - sigmoid(x_j) with x = bits / temperature.
+    """
+    u = grad_probs * probs
+    patterns = code_patterns(bits.shape[-1]).to(bits)
+    return (u @ patterns - torch.sigmoid(bits / temperature) * u.sum(-1, keepdim=True)) / temperature

@@ -96,3 +96,21 @@ def states_from_positions(points: torch.Tensor, dt: float) -> torch.Tensor:
     theta = _safe_atan2(d[..., 1], d[..., 0])
     p = points[..., 1:, :]
     return torch.stack([p[..., 0], p[..., 1], v, theta], dim=-1)
+
+
+def states_vjp(points: torch.Tensor, dt: float, grad_states: torch.Tensor) -> torch.Tensor:
+    """The gradient of ``(grad_states * states_from_positions(points, dt)).sum()`` w.r.t. points, by hand.
+
+    points (..., T, 2), grad_states (..., T-1, 4) -> (..., T, 2); autograd's derivatives (0 for the
+    heading of a still point), without building a graph (guidance calls it on every guided step).
+    """
+    d = points[..., 1:, :] - points[..., :-1, :]
+    dx, dy = d[..., 0], d[..., 1]
+    r2 = dx * dx + dy * dy
+    still = r2 < _STILL_EPS**2
+    inv_r2 = torch.where(still, torch.zeros_like(r2), 1.0 / torch.where(still, torch.ones_like(r2), r2))
+    g_speed = grad_states[..., 2] / (_safe_norm(d) * dt)  # d|d|/dd = d / |d|
+    g_heading = grad_states[..., 3] * inv_r2  # d atan2(dy, dx) = (-dy, dx) / |d|^2
+    g_d = torch.stack([g_speed * dx - g_heading * dy, g_speed * dy + g_heading * dx], -1)
+    after = torch.nn.functional.pad(grad_states[..., :2] + g_d, [0, 0, 1, 0])  # state t is point t+1's
+    return after - torch.nn.functional.pad(g_d, [0, 0, 0, 1])  # and minus its predecessor's

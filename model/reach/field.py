@@ -9,6 +9,7 @@ on to states and targets.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -43,32 +44,45 @@ def _corner_setup(sizes, index: torch.Tensor, coords: torch.Tensor):
     return lin, w, slopes
 
 
+def multilinear_4d_and_grad(flat: torch.Tensor, index: torch.Tensor, coords: torch.Tensor, sizes: tuple,
+                            with_grad: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``multilinear_4d`` on the flattened grids, without autograd: value (N,) and d value / d coords (N, 4)
+    (None unless ``with_grad``; 0 along a clamped coordinate).
+
+    The corners are contracted axis by axis (last first); the gradient along each axis is the difference
+    of the two faces, contracted with the weights of the other axes.
+    """
+    lin, w, slopes = _corner_setup(sizes, index, coords)
+    n = coords.shape[0]
+    w0, w1, w2, w3 = w[:, 0], w[:, 1].view(n, 1), w[:, 2].view(n, 1, 1), w[:, 3].view(n, 1, 1, 1)
+    c4 = flat[lin].view(n, 2, 2, 2, 2)  # axes (i0, i1, i2, i3)
+    c3 = torch.lerp(c4[..., 0], c4[..., 1], w3)  # (n, 2, 2, 2): axis 3 contracted
+    c2 = torch.lerp(c3[..., 0], c3[..., 1], w2)
+    c1 = torch.lerp(c2[..., 0], c2[..., 1], w1)
+    value = torch.lerp(c1[:, 0], c1[:, 1], w0)
+    if not with_grad:
+        return value, None
+    # d value / d w_d: the difference of the two faces along axis d, interpolated over the others.
+    d4 = c4[..., 1] - c4[..., 0]
+    d4 = torch.lerp(d4[..., 0], d4[..., 1], w2.view(n, 1, 1))
+    d4 = torch.lerp(d4[..., 0], d4[..., 1], w1)
+    d3 = c3[..., 1] - c3[..., 0]
+    d3 = torch.lerp(d3[..., 0], d3[..., 1], w1)
+    d2 = c2[..., 1] - c2[..., 0]
+    grad = torch.stack([c1[:, 1] - c1[:, 0], torch.lerp(d2[:, 0], d2[:, 1], w0),
+                        torch.lerp(d3[:, 0], d3[:, 1], w0), torch.lerp(d4[:, 0], d4[:, 1], w0)], 1)
+    return value, grad * slopes
+
+
 class _Multilinear4d(torch.autograd.Function):
-    """Value and coordinate gradient in one pass: the corners are contracted axis by axis (last
-    first), and the gradient along each axis is the difference of the two faces, contracted with the
-    weights of the axes before it. Backward is one multiply; autograd would keep ~30 intermediates."""
+    """Value and coordinate gradient in one pass (``multilinear_4d_and_grad``). Backward is one multiply;
+    autograd would keep ~30 intermediates."""
 
     @staticmethod
     def forward(ctx, flat: torch.Tensor, index: torch.Tensor, coords: torch.Tensor, sizes: tuple) -> torch.Tensor:
-        lin, w, slopes = _corner_setup(sizes, index, coords)
-        n = coords.shape[0]
-        w0, w1, w2, w3 = w[:, 0], w[:, 1].view(n, 1), w[:, 2].view(n, 1, 1), w[:, 3].view(n, 1, 1, 1)
-        c4 = flat[lin].view(n, 2, 2, 2, 2)  # axes (i0, i1, i2, i3)
-        c3 = torch.lerp(c4[..., 0], c4[..., 1], w3)  # (n, 2, 2, 2): axis 3 contracted
-        c2 = torch.lerp(c3[..., 0], c3[..., 1], w2)
-        c1 = torch.lerp(c2[..., 0], c2[..., 1], w1)
-        value = torch.lerp(c1[:, 0], c1[:, 1], w0)
-        if ctx.needs_input_grad[2]:
-            # d value / d w_d: the difference of the two faces along axis d, interpolated over the others.
-            d4 = c4[..., 1] - c4[..., 0]
-            d4 = torch.lerp(d4[..., 0], d4[..., 1], w2.view(n, 1, 1))
-            d4 = torch.lerp(d4[..., 0], d4[..., 1], w1)
-            d3 = c3[..., 1] - c3[..., 0]
-            d3 = torch.lerp(d3[..., 0], d3[..., 1], w1)
-            d2 = c2[..., 1] - c2[..., 0]
-            grad = torch.stack([c1[:, 1] - c1[:, 0], torch.lerp(d2[:, 0], d2[:, 1], w0),
-                                torch.lerp(d3[:, 0], d3[:, 1], w0), torch.lerp(d4[:, 0], d4[:, 1], w0)], 1)
-            ctx.save_for_backward(grad * slopes)
+        value, grad = multilinear_4d_and_grad(flat, index, coords, sizes, ctx.needs_input_grad[2])
+        if grad is not None:
+            ctx.save_for_backward(grad)
         return value
 
     @staticmethod
@@ -152,11 +166,60 @@ class ReachField:
         set_index = set_index.long()
         local = to_target_frame(states, targets)
         value, excess = self.local_value(local, targets[:, 2], set_index, steps_to_go.long() - 1)
-        vmax, tol, r = self.v_max[set_index], self.speed_tol[set_index], self.radius[set_index]
-        too_fast = (targets[:, 2] - vmax - tol) * (r / tol)
-        value = torch.maximum(value, too_fast)
+        return self._limited(value, excess, targets[:, 2], set_index)[0]
+
+    def value_and_grad(self, states: torch.Tensor, targets: torch.Tensor, set_index: torch.Tensor,
+                       steps_to_go: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``value`` and its derivatives without autograd: value (N,), d value / d states (N, 4) and
+        d value / d targets (N, 4); same arguments as ``value``.
+
+        Each row's value depends on that row alone, so these two are its whole Jacobian. Guidance needs
+        only this gradient; by hand it takes a tenth of autograd's ops. The value is ``value``'s arithmetic;
+        the derivatives are autograd's, subgradients included (half to each side at a tie of the maximum,
+        the clamps' masks inclusive, sign(0) = 0).
+        """
+        set_index = set_index.long()
+        local = to_target_frame(states, targets)
+        v0 = targets[:, 2]
+        p = self._grid_point(local, v0, set_index, steps_to_go.long() - 1)
+        v, dv = multilinear_4d_and_grad(self._flat.view(-1), torch.cat([p.base, p.base + self.slices]),
+                                        p.coords.repeat(2, 1), tuple(self._flat.shape[1:]))
+        (v_lo, v_hi), (d_lo, d_hi) = v.chunk(2), dv.chunk(2)
+        wb = p.wb
+        interp = (1.0 - wb) * v_lo + wb * v_hi
+        value, too_fast, top, outside = self._limited(interp, p.excess, v0, set_index)
+        one = value.new_ones(())
+        tie = interp == too_fast  # torch.maximum's gradient: half to each side at a tie
+        d_top = torch.where(outside, (top >= 0.0).to(value.dtype), one)
+        d_interp = d_top * torch.where(tie, 0.5, (interp > too_fast).to(value.dtype))  # d value / d interp
+        d_fast = d_top * torch.where(tie, 0.5, (interp < too_fast).to(value.dtype))
+        d_excess = outside.to(value.dtype) * _OUTSIDE_SLOPE
+        g = d_interp.unsqueeze(1) * ((1.0 - wb).unsqueeze(1) * d_lo + wb.unsqueeze(1) * d_hi)  # d / d coords
+        lx, ly, lv = local[:, 0], local[:, 1], local[:, 2]
+        extent, vmax = p.extent, p.vmax
+        d_lx = g[:, 0] / p.cell + d_excess * torch.sign(lx) * (lx.abs() - extent >= 0.0)
+        d_ly = (g[:, 1] / p.cell + d_excess * (ly.abs() - extent >= 0.0)) * torch.sign(ly)
+        d_lv = g[:, 2] / (vmax / (self.nv - 1)) + d_excess * (lv - vmax >= 0.0)
+        d_lth = g[:, 3] / (2.0 * math.pi / self.ntheta) * torch.where(ly < 0, -one, one)
+        d_v0 = d_interp * (v_hi - v_lo) * p.d_wb + d_fast * self._fast_slope(set_index)
+        # Back through to_target_frame: (dx, dy) rotated by -theta_t; theta_t turns the frame.
+        c, s = torch.cos(targets[:, 3]), torch.sin(targets[:, 3])
+        d_x, d_y = c * d_lx - s * d_ly, s * d_lx + c * d_ly
+        d_states = torch.stack([d_x, d_y, d_lv, d_lth], 1)
+        d_targets = torch.stack([-d_x, -d_y, d_v0, d_lx * ly - d_ly * lx - d_lth], 1)
+        return value, d_states, d_targets
+
+    def _fast_slope(self, set_index: torch.Tensor) -> torch.Tensor:
+        return self.radius[set_index] / self.speed_tol[set_index]
+
+    def _limited(self, value: torch.Tensor, excess: torch.Tensor, v0: torch.Tensor, set_index: torch.Tensor):
+        """The interpolated value with the speed limit and the outside slope: (value, too_fast, the max of the
+        two, outside), all (N,)."""
+        vmax, tol = self.v_max[set_index], self.speed_tol[set_index]
+        too_fast = (v0 - vmax - tol) * self._fast_slope(set_index)
+        top = torch.maximum(value, too_fast)
         outside = excess > 0
-        return torch.where(outside, value.clamp_min(0.0) + _OUTSIDE_SLOPE * excess, value)
+        return torch.where(outside, top.clamp_min(0.0) + _OUTSIDE_SLOPE * excess, top), too_fast, top, outside
 
     def local_value(self, local: torch.Tensor, v0: torch.Tensor, set_index: torch.Tensor,
                     slice_index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -165,6 +228,14 @@ class ReachField:
         local (N, 4), v0 (N,), set_index (N,), slice_index (N,) 0-based -> value (N,) and
         excess (N,): how far (m, and m/s for speed above v_max) the state lies outside the grid.
         """
+        p = self._grid_point(local, v0, set_index, slice_index)
+        v = multilinear_4d(self._flat, torch.cat([p.base, p.base + self.slices]), p.coords.repeat(2, 1))
+        v_lo, v_hi = v.chunk(2)
+        return (1.0 - p.wb) * v_lo + p.wb * v_hi, p.excess
+
+    def _grid_point(self, local: torch.Tensor, v0: torch.Tensor, set_index: torch.Tensor,
+                    slice_index: torch.Tensor) -> _GridPoint:
+        """Where target-frame states (N, 4) with target speeds v0 (N,) fall in the stored grids."""
         vmax = self.v_max[set_index]
         extent = self.extent[set_index, slice_index]
         cell = 2.0 * extent / (self.nx - 1)
@@ -175,10 +246,23 @@ class ReachField:
                               (th + math.pi) / (2.0 * math.pi / self.ntheta)], dim=1)
         excess = ((local[:, 0].abs() - extent).clamp_min(0.0) + (y.abs() - extent).clamp_min(0.0)
                   + (local[:, 2] - vmax).clamp_min(0.0))
-        f = (v0 / (vmax / (self.n_v0 - 1))).clamp(0.0, self.n_v0 - 1.0)
+        bin_width = vmax / (self.n_v0 - 1)
+        raw = v0 / bin_width
+        f = raw.clamp(0.0, self.n_v0 - 1.0)
         b0 = f.detach().floor().clamp(max=self.n_v0 - 2).long()
         wb = f - b0.to(f.dtype)
+        d_wb = ((raw >= 0.0) & (raw <= self.n_v0 - 1.0)).to(raw.dtype) / bin_width  # d wb / d v0, clamp's mask
         base = (set_index * self.n_v0 + b0) * self.slices + slice_index
-        v = multilinear_4d(self._flat, torch.cat([base, base + self.slices]), coords.repeat(2, 1))
-        v_lo, v_hi = v.chunk(2)
-        return (1.0 - wb) * v_lo + wb * v_hi, excess
+        return _GridPoint(coords, excess, wb, d_wb, base, cell, extent, vmax)
+
+
+@dataclass(frozen=True)
+class _GridPoint:
+    coords: torch.Tensor  # (N, 4) fractional indices into a 4-D grid
+    excess: torch.Tensor  # (N,) how far outside the grid
+    wb: torch.Tensor  # (N,) weight of the upper v0 bin
+    d_wb: torch.Tensor  # (N,) d wb / d v0 (not part of the value)
+    base: torch.Tensor  # (N,) long: the lower v0 bin's grid in the flattened stack
+    cell: torch.Tensor  # (N,) grid spacing of x and y (m)
+    extent: torch.Tensor  # (N,) half-width of the x and y grid (m)
+    vmax: torch.Tensor  # (N,) the set's top speed

@@ -19,11 +19,12 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
-from model.reach.dynamics import states_from_positions
+from model.reach.dynamics import states_from_positions, states_vjp
 from model.reach.field import ReachField
 
 
@@ -53,26 +54,48 @@ def transition_values(field: ReachField, history: torch.Tensor, future: torch.Te
     Returns values (B, tau, C) with tau = T // C (index [b, tau'-1, k-1] is the state k steps before
     token tau''s target) and valid (B, tau, C) bool (False for history states without a velocity).
     """
-    b, h = history.shape[:2]
-    tau = future.shape[1] // chunk_steps
-    pts = torch.cat([history, future[:, : tau * chunk_steps]], dim=1)
-    states = states_from_positions(pts, field.dt)  # state j belongs to point j+1; p_i -> h-2+i
-    dev = pts.device
-    tok = torch.arange(tau, device=dev).view(tau, 1)
-    k = torch.arange(1, chunk_steps + 1, device=dev).view(1, chunk_steps)
-    target_idx = (h - 2 + tok * chunk_steps + 1).expand(tau, chunk_steps)
-    state_idx = target_idx - k
-    valid = (state_idx >= 0).unsqueeze(0).expand(b, tau, chunk_steps)
-    if history_lengths is not None:  # point index of a state is state_idx+1; its predecessor must be valid
-        first_valid = (h - history_lengths.to(dev)).view(b, 1, 1)
-        valid = valid & (state_idx.unsqueeze(0) >= first_valid)
-    s = states[:, state_idx.clamp_min(0).reshape(-1)]  # (B, tau*C, 4); invalid rows are masked later
-    t = states[:, target_idx.reshape(-1)]
-    n = tau * chunk_steps
-    v = field.value(s.reshape(-1, 4), t.reshape(-1, 4),
-                    set_index.view(b, 1).expand(b, n).reshape(-1),
-                    k.expand(tau, chunk_steps).reshape(1, -1).expand(b, n).reshape(-1))
-    return v.view(b, tau, chunk_steps), valid
+    b = history.shape[0]
+    t = _Transitions.of(history, future, chunk_steps, history_lengths)
+    states = states_from_positions(t.points(history, future), field.dt)  # state j belongs to point j+1
+    s, tgt = states[:, t.state_idx], states[:, t.target_idx]  # (B, tau*C, 4); invalid rows are masked later
+    v = field.value(s.reshape(-1, 4), tgt.reshape(-1, 4), t.rows(set_index), t.steps_to_go.expand(b, -1).reshape(-1))
+    return v.view(b, t.tau, chunk_steps), t.valid
+
+
+@dataclass(frozen=True)
+class _Transitions:
+    """Which states the check reads: per token tau' and k = 1..C, the state k steps before its target."""
+
+    tau: int
+    state_idx: torch.Tensor  # (tau*C,) long into the states of [history, future]; clamped to >= 0
+    target_idx: torch.Tensor  # (tau*C,) long
+    steps_to_go: torch.Tensor  # (1, tau*C) long: k
+    valid: torch.Tensor  # (B, tau, C) bool: False for history states without a velocity
+
+    @staticmethod
+    def of(history: torch.Tensor, future: torch.Tensor, chunk_steps: int,
+           history_lengths: torch.Tensor | None) -> _Transitions:
+        b, h = history.shape[:2]
+        tau = future.shape[1] // chunk_steps
+        dev = history.device
+        tok = torch.arange(tau, device=dev).view(tau, 1)
+        k = torch.arange(1, chunk_steps + 1, device=dev).view(1, chunk_steps)
+        target_idx = (h - 2 + tok * chunk_steps + 1).expand(tau, chunk_steps)  # state of p_i is h-2+i
+        state_idx = target_idx - k
+        valid = (state_idx >= 0).unsqueeze(0).expand(b, tau, chunk_steps)
+        if history_lengths is not None:  # point index of a state is state_idx+1; its predecessor must be valid
+            first_valid = (h - history_lengths.to(dev)).view(b, 1, 1)
+            valid = valid & (state_idx.unsqueeze(0) >= first_valid)
+        return _Transitions(tau, state_idx.clamp_min(0).reshape(-1), target_idx.reshape(-1),
+                            k.expand(tau, chunk_steps).reshape(1, -1), valid)
+
+    def points(self, history: torch.Tensor, future: torch.Tensor) -> torch.Tensor:
+        """[history, the whole chunks of future] (B, H + tau*C, 2)."""
+        return torch.cat([history, future[:, : self.state_idx.shape[0]]], dim=1)
+
+    def rows(self, set_index: torch.Tensor) -> torch.Tensor:
+        """A per-agent value (B,) repeated for each checked state: (B * tau * C,)."""
+        return set_index.view(-1, 1).expand(-1, self.state_idx.shape[0]).reshape(-1)
 
 
 def feasibility_hard(field: ReachField, history: torch.Tensor, future: torch.Tensor,
@@ -103,6 +126,36 @@ def soft_log_feasibility(field: ReachField, history: torch.Tensor, future: torch
     v, valid = transition_values(field, history, future, set_index, chunk_steps, history_lengths)
     logs = F.logsigmoid(-v / softness) * valid.to(v.dtype)
     return logs.sum(dim=2).mean(dim=1)
+
+
+def soft_log_feasibility_grad(field: ReachField, history: torch.Tensor, future: torch.Tensor,
+                               set_index: torch.Tensor, chunk_steps: int, softness: float,
+                               history_lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """d sum_b soft_log_feasibility(...)_b / d future, (B, T, 2), by hand instead of autograd.
+
+    Same arguments as ``soft_log_feasibility``. The BRS lookup's and the states' derivatives are local
+    (``ReachField.value_and_grad``, ``states_vjp``), so the gradient needs no graph: about a fifth of
+    autograd's ops at guidance sizes, where the op count is the cost. Points after the last whole chunk
+    get 0.
+    """
+    b, tau = future.shape[0], future.shape[1] // chunk_steps
+    if tau == 0:
+        return torch.zeros_like(future)
+    t = _Transitions.of(history, future, chunk_steps, history_lengths)
+    pts = t.points(history, future)
+    states = states_from_positions(pts, field.dt)
+    v, d_s, d_t = field.value_and_grad(states[:, t.state_idx].reshape(-1, 4), states[:, t.target_idx].reshape(-1, 4),
+                                       t.rows(set_index), t.steps_to_go.expand(b, -1).reshape(-1))
+    # d/dv of mean_tau sum_C log sigmoid(-v / eps), zero for the invalid states
+    g_v = (torch.sigmoid(v / softness) * (-1.0 / (softness * tau))).view(b, -1) * t.valid.reshape(b, -1)
+    g_v = g_v.unsqueeze(2)
+    g_states = torch.zeros_like(states)
+    g_states.index_add_(1, t.state_idx, g_v * d_s.view(b, -1, 4))
+    g_states.index_add_(1, t.target_idx, g_v * d_t.view(b, -1, 4))
+    g_points = states_vjp(pts, field.dt, g_states)[:, history.shape[1]:]
+    if g_points.shape[1] == future.shape[1]:
+        return g_points
+    return torch.cat([g_points, future.new_zeros(b, future.shape[1] - g_points.shape[1], 2)], 1)
 
 
 def make_guidance(field: ReachField, decode_soft: Callable[[torch.Tensor], torch.Tensor],

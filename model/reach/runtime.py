@@ -13,12 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from model.codec.chunking import decode_soft, unique_objects
+from model.codec.chunking import decode_soft, decode_soft_and_vjp, unique_objects
 from model.config import DataConfig, ReachConfig
-from model.diffusion.bits import code_log_probs
+from model.diffusion.bits import code_log_probs, code_probs_vjp
 from model.diffusion.sampler import GuidanceHook
 from model.reach.field import ReachField
-from model.reach.guidance import feasibility_hard, make_guidance, select_sets
+from model.reach.guidance import feasibility_hard, make_guidance, select_sets, soft_log_feasibility_grad
 
 
 def pad_histories(histories: list[np.ndarray], keep: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -77,12 +77,15 @@ class ReachRuntime:
         return feasibility_hard(self.field, rows.points, fut, rows.sets, self.chunk_steps,
                                 rows.lengths).double().numpy()
 
-    def guidance_hook(self, forecaster, rows: HistoryRows, frame: tuple[np.ndarray, np.ndarray, np.ndarray]):
+    def guidance_hook(self, forecaster, rows: HistoryRows, frame: tuple[np.ndarray, np.ndarray, np.ndarray],
+                      closed_form: bool = True):
         """grad_log_p(A (B_g, tau, n_bits), k) -> (B_g, tau, n_bits) for these rows (unscaled).
 
         rows: ``history_rows`` of the guided samples; frame: their ``start_frames`` (the Forecaster has
         both already, for the final feasibility and the decoding). The relaxation (bit temperature, soft
-        decoding) is the forecaster's ``inference`` config.
+        decoding) is the forecaster's ``inference`` config. With the table decoding the gradient is
+        computed by hand (``closed_form``: the same derivatives as autograd, to float rounding, in a
+        fraction of the ops); ``closed_form=False`` and the code-vector decoding use autograd.
         """
         codec = forecaster.codec
         temperature = forecaster.inference.bit_temperature
@@ -90,6 +93,8 @@ class ReachRuntime:
             # E_p[decoder(code)]: one matmul with the decoded chunk table; equals the hard decoding
             # exactly once the code probabilities are one-hot.
             table = forecaster.table_tensor.flatten(1)  # (n_codes, C * 2)
+            if closed_form:
+                return self._table_hook(table, temperature, forecaster.geo, rows, frame)
 
             def relative_chunks(probs: torch.Tensor) -> torch.Tensor:
                 return (probs @ table).unflatten(-1, (self.chunk_steps, 2))
@@ -106,6 +111,18 @@ class ReachRuntime:
             return decode_soft(frame, relative_chunks(probs), forecaster.geo)
 
         return self.hook(decode_bits, rows)
+
+    def _table_hook(self, table: torch.Tensor, temperature: float, geo, rows: HistoryRows,
+                    frame: tuple[np.ndarray, np.ndarray, np.ndarray]) -> GuidanceHook:
+        """The table decoding's hook with the gradient by hand: each stage's vector-Jacobian product, last first."""
+        def grad_log_p(bits: torch.Tensor, k: int) -> torch.Tensor:
+            probs = code_log_probs(bits, temperature).exp()
+            future, chain_vjp = decode_soft_and_vjp(frame, (probs @ table).unflatten(-1, (self.chunk_steps, 2)), geo)
+            g_future = soft_log_feasibility_grad(self.field, rows.points, future, rows.sets, self.chunk_steps,
+                                                 self.cfg.softness, rows.lengths)
+            return code_probs_vjp(bits, temperature, probs, chain_vjp(g_future).flatten(-2) @ table.T)
+
+        return grad_log_p
 
     def hook(self, decode: Callable[[torch.Tensor], torch.Tensor], rows: HistoryRows) -> GuidanceHook:
         """grad_log_p(x, k) -> grad_x log p(feasible | decode(x)) for these rows (unscaled); any model's samples.

@@ -85,3 +85,21 @@ def test_plan_guides_only_the_last_steps_at_its_point(fc, point):
 def test_plan_rejects_unknown_points():
     with pytest.raises(ValueError, match="guidance point"):
         GuidancePlan("somewhere")
+
+
+@pytest.mark.parametrize("tau", [1, 2, 4])
+def test_the_closed_form_guidance_gradient_is_autograds(fc, tau):
+    # The table decoding's hook computes its gradient by hand; autograd of the same function is the reference.
+    from model.codec.chunking import start_frames
+
+    hist = _histories(3, 5, 1.9) + _histories(2, 6, 0.7)
+    hist[3] = np.repeat(hist[3][:1], 8, 0)  # a walker who stands still
+    hist[4] = hist[4][-3:]  # a short history
+    rows_hist = [h for h in hist for _ in range(4)]
+    rows, frame = fc.reach.history_rows(rows_hist), start_frames(rows_hist, fc.geo)
+    bits = torch.randn(len(rows_hist), tau, fc.policy.cfg.n_bits, generator=torch.Generator().manual_seed(tau))
+    with torch.inference_mode():
+        expected = fc.reach.guidance_hook(fc, rows, frame, closed_form=False)(bits, 2)
+        got = fc.reach.guidance_hook(fc, rows, frame)(bits, 2)
+    assert expected.abs().max() > 0
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5 * float(expected.abs().max()))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from model.reach.dynamics import DubinsLimits, extreme_controls, rollout, states_from_positions, step
+from model.reach.dynamics import DubinsLimits, extreme_controls, rollout, states_from_positions, states_vjp, step
 
 LIM = DubinsLimits(v_max=1.5, a_max=1.0, omega_max=2.0)
 
@@ -55,3 +55,13 @@ def test_gradients_are_finite_for_stationary_points():
     s = states_from_positions(pts, 0.4)
     s.sum().backward()
     assert torch.isfinite(pts.grad).all()
+
+
+def test_states_vjp_is_autograd_of_the_states():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.cumsum(torch.randn(3, 9, 2, generator=g) * 0.3, 1)
+    pts[1, 4:] = pts[1, 3]  # a walker that stops: still steps have a zero heading gradient
+    weights = torch.randn(3, 8, 4, generator=g)
+    p = pts.clone().requires_grad_(True)
+    (expected,) = torch.autograd.grad((states_from_positions(p, 0.4) * weights).sum(), p)
+    torch.testing.assert_close(states_vjp(pts, 0.4, weights), expected, rtol=1e-5, atol=1e-5)

@@ -112,3 +112,23 @@ def test_target_frame_puts_target_at_origin(heading):
     ahead = target + torch.tensor([[np.cos(heading), np.sin(heading), 0.0, 0.3]], dtype=torch.float32)
     local = to_target_frame(ahead, target)[0]
     torch.testing.assert_close(local, torch.tensor([1.0, 0.0, 0.7, 0.3]), atol=1e-5, rtol=0)
+
+
+def test_value_and_grad_is_autograd_of_value(small_cfg, small_cache):
+    # States inside, beside and outside the grids, targets below and above the speed limit: every branch.
+    field = ReachField(small_cache)
+    g = torch.Generator().manual_seed(3)
+    n = 4000
+    targets = torch.stack([torch.randn(n, generator=g) * 2, torch.randn(n, generator=g) * 2,
+                           torch.rand(n, generator=g) * 2.8, torch.rand(n, generator=g) * 6.3 - 3.15], 1)
+    states = targets + torch.randn(n, 4, generator=g) * torch.tensor([1.0, 1.0, 0.6, 1.0])
+    states[:, 2] = states[:, 2].abs()
+    sets = torch.randint(0, len(small_cfg.v_max), (n,), generator=g)
+    steps = torch.randint(1, field.slices + 1, (n,), generator=g)
+    s, t = states.clone().requires_grad_(True), targets.clone().requires_grad_(True)
+    value = field.value(s, t, sets, steps)
+    d_s, d_t = torch.autograd.grad(value.sum(), (s, t))
+    got, got_s, got_t = field.value_and_grad(states, targets, sets, steps)
+    torch.testing.assert_close(got, value.detach(), rtol=0, atol=0)
+    torch.testing.assert_close(got_s, d_s, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(got_t, d_t, rtol=1e-5, atol=1e-5)
