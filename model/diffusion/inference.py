@@ -72,6 +72,9 @@ class InferencePolicy:
         self.code_bits = policy.code_bits
         self.history_encoder = _cast(policy.history.mlp, self.dtype)  # the HistoryEncoder's MLP at this dtype
         self.denoiser = _cast(policy.denoiser, self.dtype)
+        if not compile:  # inductor packs the weights of its own graphs (freezing)
+            for module in (self.history_encoder, self.denoiser):
+                _pack_linears(module)
         self._transformer = isinstance(self.denoiser, TransformerDenoiser)
         if not self._transformer and not isinstance(self.denoiser, MLPDenoiser):
             raise ValueError(f"no inference path for {type(self.denoiser).__name__}")
@@ -86,7 +89,11 @@ class InferencePolicy:
         x = self.history.masked_input(feats).to(self.dtype)
         if self.dtype == torch.float32:
             return self.history_encoder(x).float()
-        return self.history_encoder(_pad_rows(x, bucket_rows(x.shape[0])))[:x.shape[0]].float()
+        b = x.shape[0]
+        x = _pad_rows(x, bucket_rows(b))
+        for layer in self.history_encoder:  # the module's own layers, the products through _linear (packed)
+            x = _linear(layer, x) if isinstance(layer, nn.Linear) else layer(x)
+        return x[:b].float()
 
     def denoise(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """As ``ActionPolicy.denoise`` without a padding mask: cond (B, d), a_k (B, tau, n_bits), k (B,)."""
@@ -150,8 +157,38 @@ def _norm(ln: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
     return F.layer_norm(x, ln.normalized_shape, ln.weight.float(), ln.bias.float(), ln.eps)
 
 
+def _pack_linears(module: nn.Module) -> None:
+    """Give each bf16 ``nn.Linear`` of ``module`` (and each attention's input projection) its weight packed
+    once into oneDNN's blocked layout, for ``_linear``.
+
+    Unpacked, oneDNN reorders the weight on every product: at sampling sizes (80 to 5,000 rows) a quarter
+    to a third of the product's time. The packed product gives the same bits (tests/model/
+    test_inference_precision.py). Nothing is packed without oneDNN's bf16 kernels.
+    """
+    if not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()):
+        return
+    for m in module.modules():
+        if isinstance(m, nn.Linear) and m.weight.dtype == torch.bfloat16:
+            m.packed_weight = _packed(m.weight)
+        elif isinstance(m, nn.MultiheadAttention) and m.in_proj_weight.dtype == torch.bfloat16:
+            m.packed_in_proj_weight = _packed(m.in_proj_weight)
+
+
+def _packed(weight: torch.Tensor) -> torch.Tensor:
+    with torch.no_grad():
+        return torch.ops.mkldnn._reorder_linear_weight(weight.detach(), 64)  # 64: a row-count hint only
+
+
+def _product(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, packed: torch.Tensor | None):
+    """x @ weight.T + bias, at the weight's dtype, through the packed weight where there is one."""
+    x = x.to(weight.dtype)
+    if packed is None:
+        return F.linear(x, weight, bias)
+    return torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
+
+
 def _linear(lin: nn.Linear, x: torch.Tensor) -> torch.Tensor:
-    return F.linear(x.to(lin.weight.dtype), lin.weight, lin.bias)
+    return _product(x, lin.weight, lin.bias, getattr(lin, "packed_weight", None))
 
 
 def _attention(layer: nn.TransformerEncoderLayer, h: torch.Tensor) -> torch.Tensor:
@@ -163,8 +200,8 @@ def _attention(layer: nn.TransformerEncoderLayer, h: torch.Tensor) -> torch.Tens
     attn = layer.self_attn
     b, n, d = h.shape
     heads = attn.num_heads
-    w = attn.in_proj_weight
-    qkv = F.linear(h.to(w.dtype), w, attn.in_proj_bias).float().view(b, n, 3, heads, d // heads)
+    qkv = _product(h, attn.in_proj_weight, attn.in_proj_bias, getattr(attn, "packed_in_proj_weight", None))
+    qkv = qkv.float().view(b, n, 3, heads, d // heads)
     q, key, v = qkv.unbind(2)  # (B, L, H, hd)
     scores = (q.unsqueeze(2) * key.unsqueeze(1)).sum(-1) * (1.0 / math.sqrt(d // heads))  # (B, Lq, Lk, H)
     weights = torch.softmax(scores, dim=2)

@@ -8,6 +8,7 @@ on to states and targets.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -19,6 +20,19 @@ import torch
 _OUTSIDE_SLOPE = 1.0
 
 
+@functools.lru_cache(maxsize=16)
+def _corner_constants(sizes: tuple, dtype: torch.dtype, device: str):
+    """The tensors ``_corner_setup`` needs for one grid shape: made once (outside inference mode, so any
+    caller may use them), not on every lookup."""
+    with torch.inference_mode(False):
+        hi = torch.tensor([sizes[0] - 1.0, sizes[1] - 1.0, sizes[2] - 1.0], dtype=dtype, device=device)
+        top = torch.tensor([sizes[0] - 2, sizes[1] - 2, sizes[2] - 2, sizes[3] - 1], device=device)
+        strides = torch.tensor([sizes[1] * sizes[2] * sizes[3], sizes[2] * sizes[3], sizes[3]], device=device)
+        bits = torch.tensor([[(c_ >> 2) & 1, (c_ >> 1) & 1, c_ & 1] for c_ in range(8)], device=device)
+        offsets = (bits * strides).sum(1).unsqueeze(0)  # (1, 8): the corners of axes 0-2 from the lowest
+    return hi, top, strides, offsets
+
+
 def _corner_setup(sizes, index: torch.Tensor, coords: torch.Tensor):
     """Linear indices of the 16 corners (N, 16), fractional positions in the cell (N, 4) and
     d(position)/d(coord) (N, 4): 0 where a coordinate was clamped.
@@ -27,17 +41,14 @@ def _corner_setup(sizes, index: torch.Tensor, coords: torch.Tensor):
     arithmetic, is what this costs at guidance sizes.
     """
     n = coords.shape[0]
-    hi = coords.new_tensor([sizes[0] - 1.0, sizes[1] - 1.0, sizes[2] - 1.0])
+    hi, top, strides, offsets = _corner_constants(tuple(sizes), coords.dtype, str(coords.device))
     first = coords[:, :3]
     slopes = torch.cat([((first >= 0.0) & (first <= hi)).to(coords.dtype), coords.new_ones(n, 1)], 1)
     c = torch.cat([torch.minimum(first.clamp(min=0.0), hi), torch.remainder(coords[:, 3:], float(sizes[3]))], 1)
-    top = torch.tensor([sizes[0] - 2, sizes[1] - 2, sizes[2] - 2, sizes[3] - 1], device=coords.device)
     i0 = torch.minimum(c.floor().long(), top)  # (N, 4)
     w = c - i0.to(c.dtype)
-    strides = torch.tensor([sizes[1] * sizes[2] * sizes[3], sizes[2] * sizes[3], sizes[3]], device=coords.device)
-    base = index.long() * (sizes[0] * strides[0]) + (i0[:, :3] * strides).sum(1)  # (N,)
-    bits = torch.tensor([[(c_ >> 2) & 1, (c_ >> 1) & 1, c_ & 1] for c_ in range(8)], device=coords.device)
-    lin8 = base.unsqueeze(1) + (bits * strides).sum(1).unsqueeze(0)  # (N, 8): corners of axes 0-2
+    base = index.long() * (sizes[0] * sizes[1] * sizes[2] * sizes[3]) + (i0[:, :3] * strides).sum(1)  # (N,)
+    lin8 = base.unsqueeze(1) + offsets  # (N, 8): corners of axes 0-2
     h0 = i0[:, 3]
     h1 = torch.where(h0 + 1 == sizes[3], torch.zeros_like(h0), h0 + 1)  # the heading axis wraps
     lin = (lin8.unsqueeze(2) + torch.stack([h0, h1], 1).unsqueeze(1)).reshape(n, 16)
@@ -163,31 +174,42 @@ class ReachField:
         steps_to_go (N,) long in [1, K] -> (N,) in meters (roughly). The v0 bins are interpolated
         linearly; a target faster than the set's v_max + speed tolerance is unreachable.
         """
-        set_index = set_index.long()
+        rows = self.lookup_rows(set_index, steps_to_go)
         local = to_target_frame(states, targets)
-        value, excess = self.local_value(local, targets[:, 2], set_index, steps_to_go.long() - 1)
-        return self._limited(value, excess, targets[:, 2], set_index)[0]
+        value, excess = self._local_value(local, targets[:, 2], rows)
+        return self._limited(value, excess, targets[:, 2], rows)[0]
 
-    def value_and_grad(self, states: torch.Tensor, targets: torch.Tensor, set_index: torch.Tensor,
-                       steps_to_go: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def lookup_rows(self, set_index: torch.Tensor, steps_to_go: torch.Tensor) -> LookupRows:
+        """What a lookup's rows need of the set and the slice (set_index (N,), steps_to_go (N,) in [1, K]).
+
+        It depends on neither state nor target, so guidance makes it once per request (``value_and_grad``).
+        """
+        set_index, slice_index = set_index.long(), steps_to_go.long() - 1
+        vmax, tol = self.v_max[set_index], self.speed_tol[set_index]
+        extent = self.extent[set_index, slice_index]
+        return LookupRows(set_index * (self.n_v0 * self.slices) + slice_index, vmax, extent,
+                          2.0 * extent / (self.nx - 1), vmax / (self.nv - 1), vmax / (self.n_v0 - 1), tol,
+                          self.radius[set_index] / tol)
+
+    def value_and_grad(self, states: torch.Tensor, targets: torch.Tensor,
+                       rows: LookupRows) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``value`` and its derivatives without autograd: value (N,), d value / d states (N, 4) and
-        d value / d targets (N, 4); same arguments as ``value``.
+        d value / d targets (N, 4); states and targets as for ``value``, rows from ``lookup_rows``.
 
         Each row's value depends on that row alone, so these two are its whole Jacobian. Guidance needs
-        only this gradient; by hand it takes a tenth of autograd's ops. The value is ``value``'s arithmetic;
-        the derivatives are autograd's, subgradients included (half to each side at a tie of the maximum,
-        the clamps' masks inclusive, sign(0) = 0).
+        only this gradient; by hand it takes a fraction of autograd's ops. The value is ``value``'s
+        arithmetic; the derivatives are autograd's, subgradients included (half to each side at a tie of
+        the maximum, the clamps' masks inclusive, sign(0) = 0).
         """
-        set_index = set_index.long()
         local = to_target_frame(states, targets)
         v0 = targets[:, 2]
-        p = self._grid_point(local, v0, set_index, steps_to_go.long() - 1)
+        p = self._grid_point(local, v0, rows)
         v, dv = multilinear_4d_and_grad(self._flat.view(-1), torch.cat([p.base, p.base + self.slices]),
                                         p.coords.repeat(2, 1), tuple(self._flat.shape[1:]))
         (v_lo, v_hi), (d_lo, d_hi) = v.chunk(2), dv.chunk(2)
         wb = p.wb
         interp = (1.0 - wb) * v_lo + wb * v_hi
-        value, too_fast, top, outside = self._limited(interp, p.excess, v0, set_index)
+        value, too_fast, top, outside = self._limited(interp, p.excess, v0, rows)
         one = value.new_ones(())
         tie = interp == too_fast  # torch.maximum's gradient: half to each side at a tie
         d_top = torch.where(outside, (top >= 0.0).to(value.dtype), one)
@@ -196,12 +218,11 @@ class ReachField:
         d_excess = outside.to(value.dtype) * _OUTSIDE_SLOPE
         g = d_interp.unsqueeze(1) * ((1.0 - wb).unsqueeze(1) * d_lo + wb.unsqueeze(1) * d_hi)  # d / d coords
         lx, ly, lv = local[:, 0], local[:, 1], local[:, 2]
-        extent, vmax = p.extent, p.vmax
-        d_lx = g[:, 0] / p.cell + d_excess * torch.sign(lx) * (lx.abs() - extent >= 0.0)
-        d_ly = (g[:, 1] / p.cell + d_excess * (ly.abs() - extent >= 0.0)) * torch.sign(ly)
-        d_lv = g[:, 2] / (vmax / (self.nv - 1)) + d_excess * (lv - vmax >= 0.0)
+        d_lx = g[:, 0] / rows.cell + d_excess * torch.sign(lx) * (lx.abs() - rows.extent >= 0.0)
+        d_ly = (g[:, 1] / rows.cell + d_excess * (ly.abs() - rows.extent >= 0.0)) * torch.sign(ly)
+        d_lv = g[:, 2] / rows.v_step + d_excess * (lv - rows.vmax >= 0.0)
         d_lth = g[:, 3] / (2.0 * math.pi / self.ntheta) * torch.where(ly < 0, -one, one)
-        d_v0 = d_interp * (v_hi - v_lo) * p.d_wb + d_fast * self._fast_slope(set_index)
+        d_v0 = d_interp * (v_hi - v_lo) * p.d_wb + d_fast * rows.fast_slope
         # Back through to_target_frame: (dx, dy) rotated by -theta_t; theta_t turns the frame.
         c, s = torch.cos(targets[:, 3]), torch.sin(targets[:, 3])
         d_x, d_y = c * d_lx - s * d_ly, s * d_lx + c * d_ly
@@ -209,14 +230,10 @@ class ReachField:
         d_targets = torch.stack([-d_x, -d_y, d_v0, d_lx * ly - d_ly * lx - d_lth], 1)
         return value, d_states, d_targets
 
-    def _fast_slope(self, set_index: torch.Tensor) -> torch.Tensor:
-        return self.radius[set_index] / self.speed_tol[set_index]
-
-    def _limited(self, value: torch.Tensor, excess: torch.Tensor, v0: torch.Tensor, set_index: torch.Tensor):
+    def _limited(self, value: torch.Tensor, excess: torch.Tensor, v0: torch.Tensor, rows: LookupRows):
         """The interpolated value with the speed limit and the outside slope: (value, too_fast, the max of the
         two, outside), all (N,)."""
-        vmax, tol = self.v_max[set_index], self.speed_tol[set_index]
-        too_fast = (v0 - vmax - tol) * self._fast_slope(set_index)
+        too_fast = (v0 - rows.vmax - rows.tol) * rows.fast_slope
         top = torch.maximum(value, too_fast)
         outside = excess > 0
         return torch.where(outside, top.clamp_min(0.0) + _OUTSIDE_SLOPE * excess, top), too_fast, top, outside
@@ -228,32 +245,44 @@ class ReachField:
         local (N, 4), v0 (N,), set_index (N,), slice_index (N,) 0-based -> value (N,) and
         excess (N,): how far (m, and m/s for speed above v_max) the state lies outside the grid.
         """
-        p = self._grid_point(local, v0, set_index, slice_index)
+        return self._local_value(local, v0, self.lookup_rows(set_index, slice_index.long() + 1))
+
+    def _local_value(self, local: torch.Tensor, v0: torch.Tensor,
+                     rows: LookupRows) -> tuple[torch.Tensor, torch.Tensor]:
+        p = self._grid_point(local, v0, rows)
         v = multilinear_4d(self._flat, torch.cat([p.base, p.base + self.slices]), p.coords.repeat(2, 1))
         v_lo, v_hi = v.chunk(2)
         return (1.0 - p.wb) * v_lo + p.wb * v_hi, p.excess
 
-    def _grid_point(self, local: torch.Tensor, v0: torch.Tensor, set_index: torch.Tensor,
-                    slice_index: torch.Tensor) -> _GridPoint:
+    def _grid_point(self, local: torch.Tensor, v0: torch.Tensor, rows: LookupRows) -> _GridPoint:
         """Where target-frame states (N, 4) with target speeds v0 (N,) fall in the stored grids."""
-        vmax = self.v_max[set_index]
-        extent = self.extent[set_index, slice_index]
-        cell = 2.0 * extent / (self.nx - 1)
+        extent, cell, vmax = rows.extent, rows.cell, rows.vmax
         y = local[:, 1]
         th = torch.where(y < 0, -local[:, 3], local[:, 3])  # mirror y -> -y, theta -> -theta
-        coords = torch.stack([(local[:, 0] + extent) / cell, y.abs() / cell,
-                              local[:, 2] / (vmax / (self.nv - 1)),
+        coords = torch.stack([(local[:, 0] + extent) / cell, y.abs() / cell, local[:, 2] / rows.v_step,
                               (th + math.pi) / (2.0 * math.pi / self.ntheta)], dim=1)
         excess = ((local[:, 0].abs() - extent).clamp_min(0.0) + (y.abs() - extent).clamp_min(0.0)
                   + (local[:, 2] - vmax).clamp_min(0.0))
-        bin_width = vmax / (self.n_v0 - 1)
-        raw = v0 / bin_width
+        raw = v0 / rows.bin_width
         f = raw.clamp(0.0, self.n_v0 - 1.0)
         b0 = f.detach().floor().clamp(max=self.n_v0 - 2).long()
         wb = f - b0.to(f.dtype)
-        d_wb = ((raw >= 0.0) & (raw <= self.n_v0 - 1.0)).to(raw.dtype) / bin_width  # d wb / d v0, clamp's mask
-        base = (set_index * self.n_v0 + b0) * self.slices + slice_index
-        return _GridPoint(coords, excess, wb, d_wb, base, cell, extent, vmax)
+        d_wb = ((raw >= 0.0) & (raw <= self.n_v0 - 1.0)).to(raw.dtype) / rows.bin_width  # clamp's mask
+        return _GridPoint(coords, excess, wb, d_wb, rows.base + b0 * self.slices)
+
+
+@dataclass(frozen=True)
+class LookupRows:
+    """Per-row constants of a BRS lookup (``ReachField.lookup_rows``), all (N,)."""
+
+    base: torch.Tensor  # long: the row's set and slice in the flattened grids, at v0 bin 0
+    vmax: torch.Tensor  # the set's top speed
+    extent: torch.Tensor  # half-width of the x and y grid (m)
+    cell: torch.Tensor  # grid spacing of x and y (m)
+    v_step: torch.Tensor  # grid spacing of the speed axis
+    bin_width: torch.Tensor  # spacing of the target-speed bins
+    tol: torch.Tensor  # the set's speed tolerance
+    fast_slope: torch.Tensor  # value per m/s of target speed beyond v_max + tol
 
 
 @dataclass(frozen=True)
@@ -263,6 +292,3 @@ class _GridPoint:
     wb: torch.Tensor  # (N,) weight of the upper v0 bin
     d_wb: torch.Tensor  # (N,) d wb / d v0 (not part of the value)
     base: torch.Tensor  # (N,) long: the lower v0 bin's grid in the flattened stack
-    cell: torch.Tensor  # (N,) grid spacing of x and y (m)
-    extent: torch.Tensor  # (N,) half-width of the x and y grid (m)
-    vmax: torch.Tensor  # (N,) the set's top speed

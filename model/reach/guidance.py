@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from model.reach.dynamics import states_from_positions, states_vjp
-from model.reach.field import ReachField
+from model.reach.field import LookupRows, ReachField
 
 
 def select_sets(field: ReachField, history: torch.Tensor, speed_margin: float,
@@ -55,7 +55,7 @@ def transition_values(field: ReachField, history: torch.Tensor, future: torch.Te
     token tau''s target) and valid (B, tau, C) bool (False for history states without a velocity).
     """
     b = history.shape[0]
-    t = _Transitions.of(history, future, chunk_steps, history_lengths)
+    t = _Transitions.of(history, future.shape[1] // chunk_steps, chunk_steps, history_lengths)
     states = states_from_positions(t.points(history, future), field.dt)  # state j belongs to point j+1
     s, tgt = states[:, t.state_idx], states[:, t.target_idx]  # (B, tau*C, 4); invalid rows are masked later
     v = field.value(s.reshape(-1, 4), tgt.reshape(-1, 4), t.rows(set_index), t.steps_to_go.expand(b, -1).reshape(-1))
@@ -73,10 +73,8 @@ class _Transitions:
     valid: torch.Tensor  # (B, tau, C) bool: False for history states without a velocity
 
     @staticmethod
-    def of(history: torch.Tensor, future: torch.Tensor, chunk_steps: int,
-           history_lengths: torch.Tensor | None) -> _Transitions:
+    def of(history: torch.Tensor, tau: int, chunk_steps: int, history_lengths: torch.Tensor | None) -> _Transitions:
         b, h = history.shape[:2]
-        tau = future.shape[1] // chunk_steps
         dev = history.device
         tok = torch.arange(tau, device=dev).view(tau, 1)
         k = torch.arange(1, chunk_steps + 1, device=dev).view(1, chunk_steps)
@@ -128,34 +126,50 @@ def soft_log_feasibility(field: ReachField, history: torch.Tensor, future: torch
     return logs.sum(dim=2).mean(dim=1)
 
 
-def soft_log_feasibility_grad(field: ReachField, history: torch.Tensor, future: torch.Tensor,
-                               set_index: torch.Tensor, chunk_steps: int, softness: float,
-                               history_lengths: torch.Tensor | None = None) -> torch.Tensor:
-    """d sum_b soft_log_feasibility(...)_b / d future, (B, T, 2), by hand instead of autograd.
+class SoftFeasibilityGradient:
+    """``grad(future) = d sum_b soft_log_feasibility(...)_b / d future``, (B, T, 2), by hand instead of autograd.
 
-    Same arguments as ``soft_log_feasibility``. The BRS lookup's and the states' derivatives are local
-    (``ReachField.value_and_grad``, ``states_vjp``), so the gradient needs no graph: about a fifth of
-    autograd's ops at guidance sizes, where the op count is the cost. Points after the last whole chunk
-    get 0.
+    Built once per request from what ``soft_log_feasibility`` takes besides the future (history (B, H, 2),
+    set_index (B,), ...); what depends only on those (which states are checked, the sets' and slices'
+    constants) is made on the first call for each number of tokens and kept. The BRS lookup's and the
+    states' derivatives are local (``ReachField.value_and_grad``, ``states_vjp``), so no graph is needed:
+    a fraction of autograd's ops at guidance sizes, where the op count is the cost. Points after the last
+    whole chunk get 0.
     """
-    b, tau = future.shape[0], future.shape[1] // chunk_steps
-    if tau == 0:
-        return torch.zeros_like(future)
-    t = _Transitions.of(history, future, chunk_steps, history_lengths)
-    pts = t.points(history, future)
-    states = states_from_positions(pts, field.dt)
-    v, d_s, d_t = field.value_and_grad(states[:, t.state_idx].reshape(-1, 4), states[:, t.target_idx].reshape(-1, 4),
-                                       t.rows(set_index), t.steps_to_go.expand(b, -1).reshape(-1))
-    # d/dv of mean_tau sum_C log sigmoid(-v / eps), zero for the invalid states
-    g_v = (torch.sigmoid(v / softness) * (-1.0 / (softness * tau))).view(b, -1) * t.valid.reshape(b, -1)
-    g_v = g_v.unsqueeze(2)
-    g_states = torch.zeros_like(states)
-    g_states.index_add_(1, t.state_idx, g_v * d_s.view(b, -1, 4))
-    g_states.index_add_(1, t.target_idx, g_v * d_t.view(b, -1, 4))
-    g_points = states_vjp(pts, field.dt, g_states)[:, history.shape[1]:]
-    if g_points.shape[1] == future.shape[1]:
-        return g_points
-    return torch.cat([g_points, future.new_zeros(b, future.shape[1] - g_points.shape[1], 2)], 1)
+
+    def __init__(self, field: ReachField, history: torch.Tensor, set_index: torch.Tensor, chunk_steps: int,
+                 softness: float, history_lengths: torch.Tensor | None = None):
+        self.field, self.history, self.set_index = field, history, set_index
+        self.chunk_steps, self.softness, self.history_lengths = chunk_steps, softness, history_lengths
+        self._by_tau: dict[int, tuple[_Transitions, LookupRows, torch.Tensor]] = {}
+
+    def _prepared(self, tau: int) -> tuple[_Transitions, LookupRows, torch.Tensor]:
+        if tau not in self._by_tau:
+            b = self.history.shape[0]
+            t = _Transitions.of(self.history, tau, self.chunk_steps, self.history_lengths)
+            rows = self.field.lookup_rows(t.rows(self.set_index), t.steps_to_go.expand(b, -1).reshape(-1))
+            # d/dv of mean_tau sum_C log sigmoid(-v / eps) is -sigmoid(v / eps) / (eps tau); 0 for invalid states
+            weight = t.valid.reshape(b, -1, 1).to(self.history.dtype) * (-1.0 / (self.softness * tau))
+            self._by_tau[tau] = (t, rows, weight)
+        return self._by_tau[tau]
+
+    def __call__(self, future: torch.Tensor) -> torch.Tensor:
+        b, tau = future.shape[0], future.shape[1] // self.chunk_steps
+        if tau == 0:
+            return torch.zeros_like(future)
+        t, rows, weight = self._prepared(tau)
+        pts = t.points(self.history, future)
+        states = states_from_positions(pts, self.field.dt)
+        v, d_s, d_t = self.field.value_and_grad(states[:, t.state_idx].reshape(-1, 4),
+                                                states[:, t.target_idx].reshape(-1, 4), rows)
+        g_v = torch.sigmoid(v / self.softness).view(b, -1, 1) * weight
+        g_states = torch.zeros_like(states)
+        g_states.index_add_(1, t.state_idx, g_v * d_s.view(b, -1, 4))
+        g_states.index_add_(1, t.target_idx, g_v * d_t.view(b, -1, 4))
+        g_points = states_vjp(pts, self.field.dt, g_states)[:, self.history.shape[1]:]
+        if g_points.shape[1] == future.shape[1]:
+            return g_points
+        return torch.cat([g_points, future.new_zeros(b, future.shape[1] - g_points.shape[1], 2)], 1)
 
 
 def make_guidance(field: ReachField, decode_soft: Callable[[torch.Tensor], torch.Tensor],

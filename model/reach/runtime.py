@@ -18,7 +18,7 @@ from model.config import DataConfig, ReachConfig
 from model.diffusion.bits import code_log_probs, code_probs_vjp
 from model.diffusion.sampler import GuidanceHook
 from model.reach.field import ReachField
-from model.reach.guidance import feasibility_hard, make_guidance, select_sets, soft_log_feasibility_grad
+from model.reach.guidance import SoftFeasibilityGradient, feasibility_hard, make_guidance, select_sets
 
 
 def pad_histories(histories: list[np.ndarray], keep: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -115,12 +115,13 @@ class ReachRuntime:
     def _table_hook(self, table: torch.Tensor, temperature: float, geo, rows: HistoryRows,
                     frame: tuple[np.ndarray, np.ndarray, np.ndarray]) -> GuidanceHook:
         """The table decoding's hook with the gradient by hand: each stage's vector-Jacobian product, last first."""
+        feasibility_grad = SoftFeasibilityGradient(self.field, rows.points, rows.sets, self.chunk_steps,
+                                                   self.cfg.softness, rows.lengths)
+
         def grad_log_p(bits: torch.Tensor, k: int) -> torch.Tensor:
             probs = code_log_probs(bits, temperature).exp()
             future, chain_vjp = decode_soft_and_vjp(frame, (probs @ table).unflatten(-1, (self.chunk_steps, 2)), geo)
-            g_future = soft_log_feasibility_grad(self.field, rows.points, future, rows.sets, self.chunk_steps,
-                                                 self.cfg.softness, rows.lengths)
-            return code_probs_vjp(bits, temperature, probs, chain_vjp(g_future).flatten(-2) @ table.T)
+            return code_probs_vjp(bits, temperature, probs, chain_vjp(feasibility_grad(future)).flatten(-2) @ table.T)
 
         return grad_log_p
 

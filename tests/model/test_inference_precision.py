@@ -92,7 +92,8 @@ class _MatmulRows(TorchDispatchMode):
         self.rows = set()
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        inputs = {torch.ops.aten.linear: 0, torch.ops.aten.addmm: 1, torch.ops.aten.mm: 0}
+        inputs = {torch.ops.aten.linear: 0, torch.ops.aten.addmm: 1, torch.ops.aten.mm: 0,
+                  torch.ops.mkldnn._linear_pointwise: 0}  # the packed weights' product
         if func.overloadpacket in inputs and args[inputs[func.overloadpacket]].dtype == torch.bfloat16:
             mat = args[inputs[func.overloadpacket]]
             self.rows.add(mat.reshape(-1, mat.shape[-1]).shape[0])
@@ -116,3 +117,22 @@ def test_bf16_network_sees_bucketed_row_counts_and_the_same_answer(tiny_forecast
         whole = net.denoise(cond, a_k, k)
         for b in (9, 33, 130):
             torch.testing.assert_close(net.denoise(cond[:b], a_k[:b], k[:b]), whole[:b], atol=2e-2, rtol=0)
+
+
+@pytest.mark.skipif(not (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()),
+                    reason="no oneDNN bf16 kernels: nothing is packed")
+@pytest.mark.parametrize("rows", [1, 20, 300])
+def test_packed_bf16_weights_give_the_same_bits(tiny_forecaster, rows):
+    policy = tiny_forecaster.policy
+    packed = InferencePolicy(policy, "bf16")
+    assert packed.denoiser.inp.packed_weight is not None
+    plain = InferencePolicy(policy, "bf16")
+    for m in [*plain.denoiser.modules(), *plain.history_encoder.modules()]:  # as if oneDNN were missing
+        m.__dict__.pop("packed_weight", None)
+        m.__dict__.pop("packed_in_proj_weight", None)
+    cond, a_k, k = _inputs(policy, rows, 3)
+    feats = torch.randn(rows, policy.cfg.obs_steps, 5 + policy.cfg.context_dim)
+    feats[..., -1] = 1.0
+    with torch.inference_mode():
+        assert torch.equal(packed.denoise(cond, a_k, k), plain.denoise(cond, a_k, k))
+        assert torch.equal(packed.encode_history(feats), plain.encode_history(feats))

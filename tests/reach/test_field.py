@@ -128,7 +128,7 @@ def test_value_and_grad_is_autograd_of_value(small_cfg, small_cache):
     s, t = states.clone().requires_grad_(True), targets.clone().requires_grad_(True)
     value = field.value(s, t, sets, steps)
     d_s, d_t = torch.autograd.grad(value.sum(), (s, t))
-    got, got_s, got_t = field.value_and_grad(states, targets, sets, steps)
+    got, got_s, got_t = field.value_and_grad(states, targets, field.lookup_rows(sets, steps))
     torch.testing.assert_close(got, value.detach(), rtol=0, atol=0)
     torch.testing.assert_close(got_s, d_s, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(got_t, d_t, rtol=1e-5, atol=1e-5)
