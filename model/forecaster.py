@@ -125,6 +125,8 @@ class Forecaster:
         # it to compare networks, e.g. the policy's own nn.Modules.
         self.net: InferencePolicy | None = None
         self._networks: dict[tuple[str, bool], InferencePolicy] = {}
+        # Guidance's gradient by hand (the table decoding, model.reach.runtime); benchmarks set False for autograd's.
+        self.closed_form_guidance = True
         self.network()  # cast (and compile) at load, not on the first request
 
     @property
@@ -225,7 +227,8 @@ class Forecaster:
         if rows is not None and bool((scale > 0).any()):
             guided = torch.nonzero(scale > 0).flatten()
             g = guided.numpy()
-            hook = self.reach.guidance_hook(self, rows.select(guided), tuple(f[g] for f in frame))
+            hook = self.reach.guidance_hook(self, rows.select(guided), tuple(f[g] for f in frame),
+                                            self.closed_form_guidance)
         plan = GuidancePlan.of(self.inference)
         bits = reverse_sample(net, cond, SampleNoise.cat(noises), scale, hook, guided, self.ddim_steps, plan)
         tokens = bit2int(bits).numpy()

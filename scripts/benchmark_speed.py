@@ -5,8 +5,11 @@ they see the same machine load (the ratios between them are the result on a shar
 ``module`` (sampling through the nn.Modules in fp32: the code before issue 14), ``fp32`` (the
 hand-written inference forward, model.diffusion.inference), ``bf16`` (its weights cast once to
 bfloat16, AMX matmuls) and ``bf16+compile`` / ``fp32+compile`` (torch.compile, inductor CPU, compiled
-before timing). Workloads: 1, 8, 64 and 256 agents x 20 samples, 3 tokens, guided (the checkpoint's
-``default_guidance_scale``) and unguided, with the bundle's sampler (``--samplers`` for others).
+before timing). Further modifiers, for before/after timings: ``+autograd`` (guidance's gradient by
+autograd instead of by hand) and ``+unpacked`` (bf16 weights not packed for oneDNN):
+``bf16+autograd+unpacked`` is the bf16 path before both. Workloads: 1, 8, 64 and 256 agents x 20
+samples, 3 tokens, guided (the checkpoint's ``default_guidance_scale``) and unguided, with the bundle's
+sampler (``--samplers`` for others).
 Histories are synthetic walkers (8 points, seeded). After a warm-up, ``--rounds`` timed calls
 (``--rounds-large`` above 8 agents) give p50/p99 latency and agent-forecasts/s (agents / p50).
 FLOPs per forecast are counted once per workload (``FlopCounterMode``, matmul-like ops, guidance
@@ -89,11 +92,11 @@ def build_variants(fc: Forecaster, names: list[str]) -> tuple[dict, dict]:
     nets, build_s = {}, {}
     for name in names:
         t0 = time.perf_counter()
-        if name == "module":
+        base, *extra = name.split("+")
+        if base == "module":
             nets[name] = fc.policy  # the nn.Modules themselves: the forward before issue 14
         else:
-            precision, _, extra = name.partition("+")
-            nets[name] = InferencePolicy(fc.policy, precision, compile=extra == "compile")
+            nets[name] = InferencePolicy(fc.policy, base, compile="compile" in extra, pack="unpacked" not in extra)
             nets[name].warm_up(fc.policy.cfg.max_tokens)
         build_s[name] = time.perf_counter() - t0
         print(f"variant {name}: ready in {build_s[name]:.1f} s", flush=True)
@@ -133,6 +136,12 @@ def count_flops(fc: Forecaster, req: SceneRequest) -> int:
     return int(counter.get_total_flops())
 
 
+def use_variant(fc: Forecaster, name: str, net) -> None:
+    """Sample with this variant's network, and with autograd's guidance gradient where its name says so."""
+    fc.net = net
+    fc.closed_form_guidance = "autograd" not in name.split("+")
+
+
 def time_workload(fc: Forecaster, nets: dict, agents: int, scale: float,
                   rounds: int) -> dict[str, tuple[list[float], list[float]]]:
     """Wall and process-CPU milliseconds of ``rounds`` calls per variant, the variants taking turns (seed = round).
@@ -145,7 +154,7 @@ def time_workload(fc: Forecaster, nets: dict, agents: int, scale: float,
     warmup = 2 if agents <= 8 else 1
     for r in range(warmup + rounds):
         for name, net in nets.items():
-            fc.net = net
+            use_variant(fc, name, net)
             t0, c0 = time.perf_counter(), time.process_time()
             fc.forecast([SceneRequest(hist, SAMPLES, TOKENS, scale, r)])
             if r >= warmup:
@@ -163,7 +172,7 @@ def run_workloads(fc: Forecaster, nets: dict, args, scale: float) -> list[dict]:
             rounds = args.rounds if agents <= 8 else min(args.rounds, args.rounds_large)
             for guided in (True, False):
                 s = scale if guided else 0.0
-                fc.net = fp32
+                use_variant(fc, "fp32", fp32)
                 flops = count_flops(fc, SceneRequest(walkers(agents, fc.info.dt), SAMPLES, TOKENS, s, 0))
                 for name, (ts, cpu) in time_workload(fc, nets, agents, s, rounds).items():
                     p50 = float(np.percentile(ts, 50))
@@ -178,8 +187,8 @@ def run_workloads(fc: Forecaster, nets: dict, args, scale: float) -> list[dict]:
     return rows
 
 
-def profile_table(fc: Forecaster, net, agents: int, scale: float, calls: int) -> str:
-    fc.net = net
+def profile_table(fc: Forecaster, name: str, net, agents: int, scale: float, calls: int) -> str:
+    use_variant(fc, name, net)
     req = SceneRequest(walkers(agents, fc.info.dt), SAMPLES, TOKENS, scale, 0)
     fc.forecast([req])
     t0 = time.perf_counter()
@@ -243,7 +252,7 @@ def benchmark(args) -> dict:
         for name in dict.fromkeys([args.variants[0], args.variants[-1]]):
             for agents, calls in ((1, 10), (64, 2)):
                 key = f"{name}: {agents} agent(s) x {SAMPLES} guided, {default_sampler}"
-                res["profiles"][key] = profile_table(fc, nets[name], agents, scale, calls)
+                res["profiles"][key] = profile_table(fc, name, nets[name], agents, scale, calls)
     accuracy = {}
     if args.accuracy_json:
         rows = json.loads(Path(args.accuracy_json).read_text())

@@ -59,10 +59,11 @@ class InferencePolicy:
     """``encode_history`` and ``denoise`` of a policy at ``precision``; fp32 in, fp32 out.
 
     The sampler reads ``schedule``, ``output_kind`` and ``denoise`` from it as from the policy itself.
-    The source policy is not changed (training and the fp32 path keep using it).
+    The source policy is not changed (training and the fp32 path keep using it). ``pack``: bf16 weights
+    packed once for oneDNN (``_pack_linears``; the same bits); False only to time the unpacked products.
     """
 
-    def __init__(self, policy: ActionPolicy, precision: str = "fp32", compile: bool = False):
+    def __init__(self, policy: ActionPolicy, precision: str = "fp32", compile: bool = False, pack: bool = True):
         self.dtype = precision_dtype(precision)
         self.precision, self.compiled = precision, compile
         self.cfg = policy.cfg
@@ -72,7 +73,7 @@ class InferencePolicy:
         self.code_bits = policy.code_bits
         self.history_encoder = _cast(policy.history.mlp, self.dtype)  # the HistoryEncoder's MLP at this dtype
         self.denoiser = _cast(policy.denoiser, self.dtype)
-        if not compile:  # inductor packs the weights of its own graphs (freezing)
+        if pack and not compile:  # inductor packs the weights of its own graphs (freezing)
             for module in (self.history_encoder, self.denoiser):
                 _pack_linears(module)
         self._transformer = isinstance(self.denoiser, TransformerDenoiser)

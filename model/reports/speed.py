@@ -143,7 +143,9 @@ def render(res: dict, md: Path) -> None:
              "model/diffusion/inference.py at that precision (eager fp32 runs the modules' own "
              "forward, the faster in fp32; bf16 and the compiled variants the hand-written one); `+compile` = "
              "torch.compile (inductor, dynamic shapes, freezing), compiled before timing in "
-             + ", ".join(f"{k} {v:.0f} s" for k, v in res["build_s"].items() if "compile" in k) + ". FLOPs: "
+             + ", ".join(f"{k} {v:.0f} s" for k, v in res["build_s"].items() if "compile" in k) + "; `+autograd` = "
+             "guidance's gradient by autograd instead of by hand, `+unpacked` = bf16 weights not packed for oneDNN "
+             "(both: the code before the 2026-12-15 overhead work). FLOPs: "
              "FlopCounterMode (matmul-like ops, guidance backward included) on the fp32 forward; "
              "achieved = FLOPs / p50.",
              "", "## Matmul peaks (same run)", "", "| dtype | shape | GFLOP/s |", "|---|---|---:|",

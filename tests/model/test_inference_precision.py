@@ -126,10 +126,8 @@ def test_packed_bf16_weights_give_the_same_bits(tiny_forecaster, rows):
     policy = tiny_forecaster.policy
     packed = InferencePolicy(policy, "bf16")
     assert packed.denoiser.inp.packed_weight is not None
-    plain = InferencePolicy(policy, "bf16")
-    for m in [*plain.denoiser.modules(), *plain.history_encoder.modules()]:  # as if oneDNN were missing
-        m.__dict__.pop("packed_weight", None)
-        m.__dict__.pop("packed_in_proj_weight", None)
+    plain = InferencePolicy(policy, "bf16", pack=False)
+    assert getattr(plain.denoiser.inp, "packed_weight", None) is None
     cond, a_k, k = _inputs(policy, rows, 3)
     feats = torch.randn(rows, policy.cfg.obs_steps, 5 + policy.cfg.context_dim)
     feats[..., -1] = 1.0
