@@ -51,7 +51,7 @@ def _corner_setup(sizes, index: torch.Tensor, coords: torch.Tensor):
     lin8 = base.unsqueeze(1) + offsets  # (N, 8): corners of axes 0-2
     h0 = i0[:, 3]
     h1 = torch.where(h0 + 1 == sizes[3], torch.zeros_like(h0), h0 + 1)  # the heading axis wraps
-    lin = (lin8.unsqueeze(2) + torch.stack([h0, h1], 1).unsqueeze(1)).reshape(n, 16)
+    lin = torch.stack([lin8 + h0.unsqueeze(1), lin8 + h1.unsqueeze(1)], 2).reshape(n, 16)  # (N, 8, 2) corners
     return lin, w, slopes
 
 
@@ -66,7 +66,7 @@ def multilinear_4d_and_grad(flat: torch.Tensor, index: torch.Tensor, coords: tor
     lin, w, slopes = _corner_setup(sizes, index, coords)
     n = coords.shape[0]
     w0, w1, w2, w3 = w[:, 0], w[:, 1].view(n, 1), w[:, 2].view(n, 1, 1), w[:, 3].view(n, 1, 1, 1)
-    c4 = flat[lin].view(n, 2, 2, 2, 2)  # axes (i0, i1, i2, i3)
+    c4 = flat.take(lin).view(n, 2, 2, 2, 2)  # axes (i0, i1, i2, i3)
     c3 = torch.lerp(c4[..., 0], c4[..., 1], w3)  # (n, 2, 2, 2): axis 3 contracted
     c2 = torch.lerp(c3[..., 0], c3[..., 1], w2)
     c1 = torch.lerp(c2[..., 0], c2[..., 1], w1)
