@@ -56,32 +56,38 @@ def _corner_setup(sizes, index: torch.Tensor, coords: torch.Tensor):
 
 
 def multilinear_4d_and_grad(flat: torch.Tensor, index: torch.Tensor, coords: torch.Tensor, sizes: tuple,
-                            with_grad: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+                            with_grad: bool = True, shifts: tuple[int, ...] | None = None
+                            ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """``multilinear_4d`` on the flattened grids, without autograd: value (N,) and d value / d coords (N, 4)
     (None unless ``with_grad``; 0 along a clamped coordinate).
 
-    The corners are contracted axis by axis (last first); the gradient along each axis is the difference
-    of the two faces, contracted with the weights of the other axes.
+    shifts: look the same coords up in the grids ``index + shift`` for each shift, for (P, N) values and
+    (P, N, 4) gradients; the corners and weights are found once. The corners are contracted axis by axis
+    (last first); the gradient along each axis is the difference of the two faces, contracted with the
+    weights of the other axes.
     """
     lin, w, slopes = _corner_setup(sizes, index, coords)
     n = coords.shape[0]
+    if shifts is not None:
+        grid = sizes[0] * sizes[1] * sizes[2] * sizes[3]
+        lin = torch.stack([lin + shift * grid for shift in shifts])  # (P, N, 16)
     w0, w1, w2, w3 = w[:, 0], w[:, 1].view(n, 1), w[:, 2].view(n, 1, 1), w[:, 3].view(n, 1, 1, 1)
-    c4 = flat.take(lin).view(n, 2, 2, 2, 2)  # axes (i0, i1, i2, i3)
-    c3 = torch.lerp(c4[..., 0], c4[..., 1], w3)  # (n, 2, 2, 2): axis 3 contracted
+    c4 = flat.take(lin).view(*lin.shape[:-1], 2, 2, 2, 2)  # axes (i0, i1, i2, i3)
+    c3 = torch.lerp(c4[..., 0], c4[..., 1], w3)  # (..., n, 2, 2, 2): axis 3 contracted
     c2 = torch.lerp(c3[..., 0], c3[..., 1], w2)
     c1 = torch.lerp(c2[..., 0], c2[..., 1], w1)
-    value = torch.lerp(c1[:, 0], c1[:, 1], w0)
+    value = torch.lerp(c1[..., 0], c1[..., 1], w0)
     if not with_grad:
         return value, None
     # d value / d w_d: the difference of the two faces along axis d, interpolated over the others.
     d4 = c4[..., 1] - c4[..., 0]
-    d4 = torch.lerp(d4[..., 0], d4[..., 1], w2.view(n, 1, 1))
+    d4 = torch.lerp(d4[..., 0], d4[..., 1], w2)
     d4 = torch.lerp(d4[..., 0], d4[..., 1], w1)
     d3 = c3[..., 1] - c3[..., 0]
     d3 = torch.lerp(d3[..., 0], d3[..., 1], w1)
     d2 = c2[..., 1] - c2[..., 0]
-    grad = torch.stack([c1[:, 1] - c1[:, 0], torch.lerp(d2[:, 0], d2[:, 1], w0),
-                        torch.lerp(d3[:, 0], d3[:, 1], w0), torch.lerp(d4[:, 0], d4[:, 1], w0)], 1)
+    grad = torch.stack([c1[..., 1] - c1[..., 0], torch.lerp(d2[..., 0], d2[..., 1], w0),
+                        torch.lerp(d3[..., 0], d3[..., 1], w0), torch.lerp(d4[..., 0], d4[..., 1], w0)], -1)
     return value, grad * slopes
 
 
@@ -204,9 +210,8 @@ class ReachField:
         local = to_target_frame(states, targets)
         v0 = targets[:, 2]
         p = self._grid_point(local, v0, rows)
-        v, dv = multilinear_4d_and_grad(self._flat.view(-1), torch.cat([p.base, p.base + self.slices]),
-                                        p.coords.repeat(2, 1), tuple(self._flat.shape[1:]))
-        (v_lo, v_hi), (d_lo, d_hi) = v.chunk(2), dv.chunk(2)
+        (v_lo, v_hi), (d_lo, d_hi) = multilinear_4d_and_grad(self._flat.view(-1), p.base, p.coords,
+                                                             tuple(self._flat.shape[1:]), shifts=(0, self.slices))
         wb = p.wb
         interp = (1.0 - wb) * v_lo + wb * v_hi
         value, too_fast, top, outside = self._limited(interp, p.excess, v0, rows)
