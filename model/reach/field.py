@@ -255,8 +255,13 @@ class ReachField:
     def _local_value(self, local: torch.Tensor, v0: torch.Tensor,
                      rows: LookupRows) -> tuple[torch.Tensor, torch.Tensor]:
         p = self._grid_point(local, v0, rows)
-        v = multilinear_4d(self._flat, torch.cat([p.base, p.base + self.slices]), p.coords.repeat(2, 1))
-        v_lo, v_hi = v.chunk(2)
+        if p.coords.requires_grad:  # autograd carries the lookup's gradient on (guidance by autograd)
+            v = multilinear_4d(self._flat, torch.cat([p.base, p.base + self.slices]), p.coords.repeat(2, 1))
+            v_lo, v_hi = v.chunk(2)
+        else:  # no graph (the final feasibility): both v0 bins from one corner search, the same values
+            sizes = tuple(self._flat.shape[1:])
+            (v_lo, v_hi), _ = multilinear_4d_and_grad(self._flat.view(-1), p.base, p.coords, sizes, with_grad=False,
+                                                      shifts=(0, self.slices))
         return (1.0 - p.wb) * v_lo + p.wb * v_hi, p.excess
 
     def _grid_point(self, local: torch.Tensor, v0: torch.Tensor, rows: LookupRows) -> _GridPoint:

@@ -132,3 +132,18 @@ def test_value_and_grad_is_autograd_of_value(small_cfg, small_cache):
     torch.testing.assert_close(got, value.detach(), rtol=0, atol=0)
     torch.testing.assert_close(got_s, d_s, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(got_t, d_t, rtol=1e-5, atol=1e-5)
+
+
+def test_value_without_a_graph_is_the_value_with_one(small_cfg, small_cache):
+    # The final feasibility looks up without autograd (both v0 bins from one corner search); same values.
+    field = ReachField(small_cache)
+    g = torch.Generator().manual_seed(4)
+    n = 2000
+    targets = torch.stack([torch.randn(n, generator=g), torch.randn(n, generator=g),
+                           torch.rand(n, generator=g) * 2.5, torch.rand(n, generator=g) * 6.3 - 3.15], 1)
+    states = targets + torch.randn(n, 4, generator=g) * 0.7
+    sets = torch.randint(0, len(small_cfg.v_max), (n,), generator=g)
+    steps = torch.randint(1, field.slices + 1, (n,), generator=g)
+    with_graph = field.value(states.clone().requires_grad_(True), targets, sets, steps).detach()
+    with torch.no_grad():
+        assert torch.equal(field.value(states, targets, sets, steps), with_graph)
