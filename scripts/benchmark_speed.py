@@ -2,11 +2,12 @@
 
 Variants (``--variants``), all timed in the same process, round-robin within each workload so that
 they see the same machine load (the ratios between them are the result on a shared machine):
-``module`` (sampling through the nn.Modules in fp32: the code before issue 14), ``fp32`` (the
+``module`` (sampling through the nn.Modules in fp32: the network before issue 14), ``fp32`` (the
 hand-written inference forward, model.diffusion.inference), ``bf16`` (its weights cast once to
 bfloat16, AMX matmuls) and ``bf16+compile`` / ``fp32+compile`` (torch.compile, inductor CPU, compiled
 before timing). Further modifiers, for before/after timings: ``+autograd`` (guidance's gradient by
-autograd instead of by hand) and ``+unpacked`` (bf16 weights not packed for oneDNN):
+autograd instead of by hand; without it every variant, ``module`` too, guides by hand) and ``+unpacked``
+(bf16 weights not packed for oneDNN):
 ``bf16+autograd+unpacked`` is the bf16 path before both. Workloads: 1, 8, 64 and 256 agents x 20
 samples, 3 tokens, guided (the checkpoint's ``default_guidance_scale``) and unguided, with the bundle's
 sampler (``--samplers`` for others).
