@@ -72,7 +72,7 @@ class CancelToken:
     def __init__(self, task_cancelled_reason: str = "cancelled") -> None:
         self.task_cancelled_reason = task_cancelled_reason
         self._loop = asyncio.get_running_loop()
-        self._event = asyncio.Event()
+        self._callbacks: list[Callable[[], None]] = []
         self.reason: str | None = None
 
     @property
@@ -92,12 +92,16 @@ class CancelToken:
     def _set(self, reason: str) -> None:
         if self.reason is None:
             self.reason = reason
-            self._event.set()
+            for callback in list(self._callbacks):
+                callback()
 
-    async def wait(self) -> str:
-        await self._event.wait()
-        assert self.reason is not None
-        return self.reason
+    def add_callback(self, callback: Callable[[], None]) -> None:
+        """Call ``callback()`` on the token's loop when it is cancelled (only the first time)."""
+        self._callbacks.append(callback)
+
+    def remove_callback(self, callback: Callable[[], None]) -> None:
+        if callback in self._callbacks:
+            self._callbacks.remove(callback)
 
 
 @dataclass(frozen=True)
@@ -186,17 +190,30 @@ class Batcher:
         self._queue.append(job)
         self._on_depth(len(self._queue))
         self._wakeup.set()
-        watcher = None if cancel is None else asyncio.ensure_future(cancel.wait())
+        # One waiter woken by whichever comes first: the answer, the token, the deadline. Callbacks, not a
+        # watcher task and asyncio.wait: no task, set or extra loop turn per request. The collector still
+        # owns the job's future: waking up never cancels it.
+        loop = asyncio.get_running_loop()
+        woken = loop.create_future()
+
+        def wake(_: object = None) -> None:
+            if not woken.done():
+                woken.set_result(None)
+
+        job.future.add_done_callback(wake)
+        timer = loop.call_later(timeout_s, wake)
+        if cancel is not None:
+            cancel.add_callback(wake)
         try:
-            # asyncio.wait never cancels what it waits on: the collector still owns the job's future.
-            await asyncio.wait({job.future} if watcher is None else {job.future, watcher}, timeout=timeout_s,
-                               return_when=asyncio.FIRST_COMPLETED)
+            await woken
         except asyncio.CancelledError:
             self._drop(job, _task_cancelled_reason(cancel))
             raise
         finally:
-            if watcher is not None:
-                watcher.cancel()
+            timer.cancel()
+            job.future.remove_done_callback(wake)
+            if cancel is not None:
+                cancel.remove_callback(wake)
         if job.future.done():
             return job.future.result()
         if cancel is not None and cancel.cancelled:

@@ -157,7 +157,8 @@ class DisconnectMiddleware:
                 watcher.cancel()
 
 
-def cancel_token(request: Request) -> CancelToken | None:
+# async: FastAPI runs a plain-def dependency on its thread pool, two thread hops per request (service.deps).
+async def cancel_token(request: Request) -> CancelToken | None:
     """The request's ``CancelToken`` (None when the app runs without ``DisconnectMiddleware``)."""
     return getattr(request.state, CANCEL_STATE, None)
 

@@ -236,10 +236,13 @@ def proc_status(pid: int) -> dict[str, int]:
 
 
 class ServeProcess:
-    """``python -m service.cli serve`` with its output in ``log_dir``; stopped on exit, never left running."""
+    """``python -m service.cli serve`` with its output in ``log_dir``; stopped on exit, never left running.
+
+    ``repo``: the source tree it runs in (another checkout for a before/after benchmark; put that tree on
+    ``PYTHONPATH`` in ``env`` too when this process has one)."""
 
     def __init__(self, checkpoint: str | Path, log_dir: Path, env: dict[str, str] | None = None,
-                 log_level: str = "info", grpc_port: int | None = None) -> None:
+                 log_level: str = "info", grpc_port: int | None = None, repo: Path = REPO) -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.grpc_port = grpc_port
@@ -250,7 +253,7 @@ class ServeProcess:
         if grpc_port is not None:
             argv += ["--grpc-port", str(grpc_port)]
         self._log = open(self.log_path, "wb")  # a file, not a pipe: a full pipe would block the server
-        self.proc = subprocess.Popen(argv, cwd=REPO, env=full_env, stdout=self._log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(argv, cwd=repo, env=full_env, stdout=self._log, stderr=subprocess.STDOUT)
 
     @property
     def pid(self) -> int:

@@ -4,6 +4,7 @@ The app is used without its lifespan, so no checkpoint is loaded and model route
 everything with a model is in test_e2e_server.py.
 """
 
+import inspect
 import json
 
 import pytest
@@ -111,3 +112,33 @@ def test_a_422_counts_every_error_it_found_even_past_the_cut():
     assert many.detail == f"body.agents.0: bad (and {MAX_ERRORS + 9} more; errors lists {MAX_ERRORS})"
     few = invalid([field_error(["body", "a"], "bad"), field_error(["body", "b"], "worse")])
     assert few.detail == "body.a: bad (and 1 more)" and invalid([field_error(["body"], "x")]).detail == "body: x"
+
+
+
+def _is_async(call) -> bool:
+    # A function, or an instance (HTTPBearer) whose __call__ is one.
+    return inspect.iscoroutinefunction(call) or inspect.iscoroutinefunction(type(call).__call__)
+
+
+def _dependency_calls(dependant):
+    for dep in dependant.dependencies:
+        yield dep.call
+        yield from _dependency_calls(dep)
+
+
+def test_no_request_runs_on_the_thread_pool():
+    # FastAPI runs a plain-def endpoint or dependency on its thread pool: two thread hops per call, each a
+    # wait for the scheduler on a busy machine (scripts/results/service.md, 2026-12-15, late evening).
+    from fastapi.dependencies.utils import get_dependant
+    from fastapi.routing import APIRoute
+
+    from service.deps import bearer_auth
+    from service.routes import health, v1
+
+    routes = [r for router in (health, v1) for r in router.routes if isinstance(r, APIRoute)]
+    assert "/v1/forecast" in {r.path for r in routes}
+    check = bearer_auth("k")  # the dependency every /v1 route gets when the service has a key
+    for name, call, dependant in [(r.path, r.endpoint, r.dependant) for r in routes] + [
+            ("auth", check, get_dependant(path="/", call=check))]:
+        for fn in (call, *_dependency_calls(dependant)):
+            assert _is_async(fn), f"{name}: {getattr(fn, '__name__', fn)} is not async"
