@@ -31,6 +31,30 @@ def queue_depth(url: str) -> float:
     return float(found.group(1)) if found else 0.0
 
 
+def send_connected(url: str, seeds: range, results: dict[int, httpx.Response | Exception]) -> list[threading.Thread]:
+    """A thread per seed that posts ``heavy_body(seed)`` on a connection it opened first; returns once every
+    connection is open, so the listener that SIGTERM closes cannot refuse one (a request still connecting
+    then was refused, more often the sooner the server queued the others)."""
+    opened = threading.Barrier(len(seeds) + 1)
+
+    def send(seed: int) -> None:
+        with httpx.Client(base_url=url, timeout=120) as client:
+            try:
+                client.get("/livez")
+            finally:
+                opened.wait()
+            try:
+                results[seed] = client.post("/v1/forecast", json=heavy_body(seed))
+            except httpx.HTTPError as exc:
+                results[seed] = exc
+
+    threads = [threading.Thread(target=send, args=(s,)) for s in seeds]
+    for t in threads:
+        t.start()
+    opened.wait(30)
+    return threads
+
+
 def wait_until_queued(url: str, depth: int, timeout_s: float = 30.0) -> None:
     # One batch computes while the others wait: then they are in flight for sure, not still connecting.
     deadline = time.monotonic() + timeout_s
@@ -45,16 +69,7 @@ def test_sigterm_mid_load_finishes_requests_in_flight_and_exits_0(tiny_checkpoin
     with ServeProcess(tiny_checkpoint, tmp_path, env=env) as server:
         server.wait_ready()
         results: dict[int, httpx.Response | Exception] = {}
-
-        def send(seed: int) -> None:
-            try:
-                results[seed] = httpx.post(server.url + "/v1/forecast", json=heavy_body(seed), timeout=120)
-            except httpx.HTTPError as exc:
-                results[seed] = exc
-
-        threads = [threading.Thread(target=send, args=(s,)) for s in range(IN_FLIGHT)]
-        for t in threads:
-            t.start()
+        threads = send_connected(server.url, range(IN_FLIGHT), results)
         wait_until_queued(server.url, 2)
         signalled = time.monotonic()
         code = server.terminate(timeout_s=EXIT_WITHIN_S)
@@ -89,17 +104,8 @@ def test_sigterm_stops_accepting_at_once_while_in_flight_requests_finish(tiny_ch
     env = {"REACHCAST_MAX_BATCH_AGENTS": "8", "REACHCAST_MAX_WAIT_MS": "0"}
     with ServeProcess(tiny_checkpoint, tmp_path, env=env) as server:
         server.wait_ready()
-        results: list[httpx.Response | Exception] = []
-
-        def send(seed: int) -> None:
-            try:
-                results.append(httpx.post(server.url + "/v1/forecast", json=heavy_body(seed), timeout=120))
-            except httpx.HTTPError as exc:
-                results.append(exc)
-
-        threads = [threading.Thread(target=send, args=(s,)) for s in range(3)]
-        for t in threads:
-            t.start()
+        sent: dict[int, httpx.Response | Exception] = {}
+        threads = send_connected(server.url, range(3), sent)
         wait_until_queued(server.url, 1)  # the server has work to finish, so it stays up a while
         server.proc.send_signal(signal.SIGTERM)
         signalled = time.monotonic()
@@ -118,6 +124,7 @@ def test_sigterm_stops_accepting_at_once_while_in_flight_requests_finish(tiny_ch
         code = server.proc.wait(EXIT_WITHIN_S)
         for t in threads:
             t.join(30)
+    results = list(sent.values())
     answered = [a for a in attempts if isinstance(a, bytes) and a.startswith(b"HTTP/")]
     print(f"after SIGTERM: {len(attempts)} connection attempts in 0.02-0.3 s, {len(answered)} answered")
     assert attempts and answered == [], attempts
