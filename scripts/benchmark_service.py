@@ -4,6 +4,8 @@ In-process: ``Forecaster.forecast`` called directly, one request at a time. HTTP
 child process (default micro-batching settings) and ``clients.ReachcastClient`` threads in this process,
 ``--clients`` at once. Reports the median latency and throughput of both and their ratios (the overhead
 of the service: validation, JSON, transport, batching). Appends a section to scripts/results/service.md.
+The two are timed in separate phases, so on a shared machine the model's own time can move between them;
+scripts/benchmark_http_overhead.py measures the per-request overhead with the variants interleaved.
 
     python scripts/benchmark_service.py [--checkpoint DIR] [--clients 4] [--requests 12]
 """
