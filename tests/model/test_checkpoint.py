@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from model.bundle import load_model, save_model
+from model.bundle import load_model, save_model, set_inference
 from model.checkpoint import FORMAT_VERSION, CheckpointError, identity_of, sha256_file
 from model.cli.main import main
 from model.config import InferenceConfig
-from model.forecaster import DEFAULT_CHECKPOINT, Forecaster, SceneRequest
+from model.forecaster import Forecaster, SceneRequest
 
-FORMAT1_MANIFEST = "tests/model/data/shipped_format1_manifest.json"  # the shipped manifest before format 2
+FORMAT1_MANIFEST = "tests/model/data/shipped_format1_manifest.json"  # a real format-1 manifest: its key layout
 
 
 @pytest.fixture
@@ -156,64 +156,106 @@ def test_missing_and_garbage_checkpoints_are_refused(copy_ckpt, tmp_path):
         Forecaster.load(copy_ckpt)
 
 
+@pytest.fixture(scope="module")
+def format2_source(tiny_reach_checkpoint, tmp_path_factory):
+    """The tiny bundle with reachable sets, serving with DDIM and a beam unlike its training beam."""
+    out = tmp_path_factory.mktemp("format2") / "source"
+    return set_inference(tiny_reach_checkpoint, {"sampler": "ddim", "steps": 4, "encode_beam": 3}, None, out)
+
+
+def _as_format1(manifest):
+    """Format-2 ``manifest`` written as format 1 wrote it: the key layout of the recorded format-1 manifest.
+
+    Format 1 held the serving settings as loose keys, the guidance plan in the reach config, no history_keep,
+    no build list, and a train config of fewer keys.
+    """
+    layout = json.loads(open(FORMAT1_MANIFEST).read())
+    configs, inference = manifest["configs"], manifest["configs"]["inference"]
+    old = {key: manifest[key] for key in ("created", "files", "metrics", "name", "normalizer", "provenance",
+                                          "version")}
+    old["configs"] = {section: {k: configs[section].get(k, inference.get(k)) for k in keys}
+                      for section, keys in layout["configs"].items()}
+    old["train_config"] = {k: manifest["train_config"][k] for k in layout["train_config"]}
+    old.update(format_version=1, context_source=inference["context_source"],
+               ddim_steps=inference["steps"] if inference["sampler"] == "ddim" else 0,
+               default_guidance_scale=inference["default_guidance_scale"],
+               default_tokens=inference["default_tokens"], encode_beam=inference["encode_beam"])
+    assert old.keys() == layout.keys() and configs["reach"].keys() < old["configs"]["reach"].keys()
+    return old
+
+
 @pytest.fixture
-def shipped_format1(tmp_path):
-    """The shipped bundle as format 1 had it: the same tensor files with the old manifest."""
+def format1(format2_source, tmp_path):
+    """``format2_source`` as a format-1 bundle: the same tensor files with a format-1 manifest."""
     path = tmp_path / "format1"
     path.mkdir()
     for name in ("weights.safetensors", "reach.safetensors"):
-        shutil.copyfile(DEFAULT_CHECKPOINT / name, path / name)
-    shutil.copyfile(FORMAT1_MANIFEST, path / "manifest.json")
+        shutil.copyfile(format2_source / name, path / name)
+    (path / "manifest.json").write_text(json.dumps(_as_format1(_manifest(format2_source)), indent=2))
     return path
 
 
-def test_format1_is_refused_with_the_command_to_run(shipped_format1):
+def test_format1_is_refused_with_the_command_to_run(format1):
     with pytest.raises(CheckpointError, match="format version 1.*reachcast upgrade-checkpoint"):
-        Forecaster.load(shipped_format1)
+        Forecaster.load(format1)
 
 
-def test_upgrade_checkpoint_reproduces_the_shipped_bundle(shipped_format1, tmp_path):
-    # The shipped manifest records the upgrade command that made it; rerunning it on the format-1 bundle gives
-    # the same manifest (ignoring the command's own date and duration) and byte-identical tensor files.
-    # Settings changed by command after the upgrade (set-inference) are replayed after it.
-    shipped = _manifest(DEFAULT_CHECKPOINT)
-    at = max(i for i, step in enumerate(shipped["build"]) if step["argv"][1] == "upgrade-checkpoint")
-    upgrade = shipped["build"][at]
-    assert upgrade["argv"][:3] == ["reachcast", "upgrade-checkpoint", "<bundle>"]
+BUILT_WITH = ["reachcast train --out <bundle> --beam 1", "reachcast brs --checkpoint <bundle> --ddim-steps 4"]
+
+
+def test_upgrade_checkpoint_restores_the_bundle_and_its_recorded_command_reproduces_it(format1, format2_source,
+                                                                                         tmp_path):
+    source_manifest = (format1 / "manifest.json").read_text()
     out = tmp_path / "v2"
-    argv = [str(shipped_format1), "--out", str(out), *upgrade["argv"][3:]]
-    assert main(["upgrade-checkpoint", *argv]) == 0
-    for later in shipped["build"][at + 1:]:
-        assert main([str(out) if a == "<bundle>" else a for a in later["argv"][1:]]) == 0
-    converted = _manifest(out)
-    for m in (converted, shipped):
-        m.pop("bundle_sha256")
-        for step in m["build"][at:]:
-            step.pop("at"), step.pop("seconds")
-            step["argv"] = [a for a in step["argv"] if a not in (str(shipped_format1), "--out")]
-    assert converted == shipped
+    flags = [a for c in BUILT_WITH for a in ("--built-with", c)]
+    flags += ["--train-beam", "1", "--train-seconds", "codec=4", "--train-seconds", "reach=2.5"]
+    assert main(["upgrade-checkpoint", str(format1), "--out", str(out), *flags]) == 0
+    converted, source = _manifest(out), _manifest(format2_source)
+    # Configs, serving settings and files come back as the format-2 bundle had them (format 1's history_keep
+    # and plan were its defaults); the train config gets the declared beam and format 1's val_stride (2, the
+    # tiny bundle used 1), and the declared stage times replace the recorded ones.
+    expected = {k: v for k, v in source.items() if k not in ("build", "bundle_sha256")}
+    expected["train_config"] = dict(_as_format1(source)["train_config"], encode_beam=1, val_stride=2)
+    expected["metrics"] = dict(source["metrics"], train_seconds={"codec": 4.0, "reach": 2.5})
+    assert {k: v for k, v in converted.items() if k not in ("build", "bundle_sha256")} == expected
+    declared = "at upgrade from format 1, which recorded no commands"
+    assert converted["build"][:-1] == [{"argv": shlex.split(c), "declared": declared} for c in BUILT_WITH]
+    upgrade = converted["build"][-1]
+    assert upgrade["argv"] == ["reachcast", "upgrade-checkpoint", str(format1), "--out", "<bundle>", *flags]
     for name in ("weights.safetensors", "reach.safetensors"):
-        assert (out / name).read_bytes() == (DEFAULT_CHECKPOINT / name).read_bytes()
-    assert (shipped_format1 / "manifest.json").read_text() == open(FORMAT1_MANIFEST).read()  # --out: SRC kept
+        assert (out / name).read_bytes() == (format2_source / name).read_bytes()
+    assert (format1 / "manifest.json").read_text() == source_manifest  # --out: SRC kept
+    a, b = _forecast(Forecaster.load(out)), _forecast(Forecaster.load(format2_source))
+    np.testing.assert_array_equal(a.tokens, b.tokens)
+    np.testing.assert_array_equal(a.trajectories, b.trajectories)
+    # Rerunning the recorded command gives the same manifest, but for the command's own date and duration.
+    again = tmp_path / "again"
+    assert main([str(again) if a == "<bundle>" else a for a in upgrade["argv"][1:]]) == 0
+    rerun = _manifest(again)
+    for m in (converted, rerun):
+        m.pop("bundle_sha256"), m["build"][-1].pop("at"), m["build"][-1].pop("seconds")
+    assert rerun == converted
 
 
-def test_upgrade_fills_what_format1_left_implicit(shipped_format1):
-    m = json.loads((shipped_format1 / "manifest.json").read_text())
+def test_upgrade_fills_what_format1_left_implicit(format1):
+    m = _manifest(format1)
+    assert (m["ddim_steps"], m["encode_beam"], m["default_guidance_scale"]) == (4, 3, 1.0)
     for key in ("ddim_steps", "encode_beam", "default_guidance_scale"):
         m.pop(key)
-    (shipped_format1 / "manifest.json").write_text(json.dumps(m))
-    assert main(["upgrade-checkpoint", str(shipped_format1)]) == 0  # in place
-    inference = Forecaster.load(shipped_format1).inference
+    (format1 / "manifest.json").write_text(json.dumps(m))
+    assert main(["upgrade-checkpoint", str(format1)]) == 0  # in place
+    inference = Forecaster.load(format1).inference
     # what the format-1 reader did without those keys: DDPM, greedy encoding, no default guidance
     assert (inference.sampler, inference.steps, inference.encode_beam, inference.default_guidance_scale) == \
         ("ddpm", 0, 1, 0.0)
-    assert main(["upgrade-checkpoint", str(shipped_format1)]) == 2  # already format 2
+    assert _manifest(format1)["train_config"]["encode_beam"] == 1  # the train beam: format 1's encode_beam
+    assert main(["upgrade-checkpoint", str(format1)]) == 2  # already format 2
 
 
-def test_upgrade_refuses_a_damaged_format1_bundle(shipped_format1, capsys):
-    with open(shipped_format1 / "weights.safetensors", "r+b") as handle:
+def test_upgrade_refuses_a_damaged_format1_bundle(format1, capsys):
+    with open(format1 / "weights.safetensors", "r+b") as handle:
         handle.seek(1000)
         handle.write(b"\x00\x01\x02")
-    assert main(["upgrade-checkpoint", str(shipped_format1), "--built-with", shlex.join(["reachcast", "x"])]) == 2
+    assert main(["upgrade-checkpoint", str(format1), "--built-with", shlex.join(["reachcast", "x"])]) == 2
     assert "fails its sha256 check" in capsys.readouterr().err
-    assert _manifest(shipped_format1)["format_version"] == 1
+    assert _manifest(format1)["format_version"] == 1
