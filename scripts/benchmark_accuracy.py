@@ -261,7 +261,13 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if args.train:
         train_missing(args, model_rows)
-    cache, missing = evaluate_rows(args, model_rows, out / "accuracy.json")
+    if args.report_only:  # tables from the cached cells alone; a cell never run shows as "not run"
+        cache = load_cache(out / "accuracy.json")
+        missing = {r.key: "cells not run (--report-only)" for r in model_rows
+                   if not any(cached(cache, r, s, t, seed, args) for s in args.scenes for t in args.future_steps
+                              for seed in args.seeds)}
+    else:
+        cache, missing = evaluate_rows(args, model_rows, out / "accuracy.json")
     report = Report(args=args, rows=selected, model_rows=model_rows, cache=cache, missing=missing,
                                     cell_key=cell_key, seconds=0.0, argv=sys.argv[1:] if argv is None else argv)
     figures = draw_figures(report, out, example_model=_example_model(args, selected))
@@ -297,6 +303,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--ray-address", default=None, metavar="ADDR",
                    help="with --train: our rows' folds as Ray tasks on this cluster (HOST:PORT, auto or local)")
     p.add_argument("--force", action="store_true", help="recompute the selected cells even when cached")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the tables from the cached cells, computing none (missing cells: 'not run')")
     p.add_argument("--out-dir", default=str(RESULTS), help="where accuracy.json/.md and the PNGs go")
     return p.parse_args(argv)
 
