@@ -156,6 +156,8 @@ def main() -> int:
     parser.add_argument("--data-dir", required=True, help="ETH/UCY root (<scene>/<split>/*.txt)")
     parser.add_argument("--checkpoint", default="model/weights/default", help="the shipped checkpoint")
     parser.add_argument("--folds", default="", help="folder of leave-one-scene-out checkpoints (<scene>/)")
+    parser.add_argument("--fold-scenes", nargs="+", choices=SCENES, default=list(SCENES),
+                        help="with --folds: the folds to check (univ's 40 agents an instant make it the slow one)")
     parser.add_argument("--max-instants", type=int, default=150, help="evenly spaced instants per data set")
     parser.add_argument("--future-steps", type=int, default=12)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -171,7 +173,7 @@ def main() -> int:
                          "rows": rows_for(shipped, load_split(args.data_dir, "all", "val"), spec, args.seeds)}
     if args.folds:
         per_scene, hashes = {}, {}
-        for scene in SCENES:
+        for scene in args.fold_scenes:
             print(f"fold {scene} on its held-out test scene", flush=True)
             fold = Path(args.folds) / scene
             hashes[scene] = bundle_hash(fold)
@@ -194,7 +196,8 @@ def main() -> int:
     lines += [f"## Shipped checkpoint ({result['shipped']['bundle']}) on the val parts of every recording", ""]
     lines += table(result["shipped"]["rows"])
     if args.folds:
-        lines += ["", f"## Leave-one-scene-out folds ({args.folds}) on their held-out scenes, five-scene average", ""]
+        lines += ["", f"## Leave-one-scene-out folds ({args.folds}) on their held-out scenes "
+                  f"({', '.join(args.fold_scenes)}), average", ""]
         lines += table(result["folds"]["average"])
     (out / "unseen.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {out / 'unseen.md'}")
