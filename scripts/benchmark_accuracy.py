@@ -90,11 +90,12 @@ ROWS = (
     Row("plainvq", "ours, plain VQ-VAE", "folds_plainvq", 1.0, _OURS + " --plain-vq"),
     Row("d64", "ours, d_model 64", "folds_d64", 1.0, _D64),
     Row("ours_ng_ddim", "ours, no guidance, DDIM-5", "folds", 0.0, _OURS, ddim_steps=5),
-    Row("ours_ddim", "ours (full), DDIM-5 (shipped sampler)", "folds", 1.0, _OURS, ddim_steps=5),
+    Row("ours_ddim", "old recipe (full), DDIM-5", "folds", 1.0, _OURS, curve=True, ddim_steps=5),
     Row("ours", "ours (full)", "folds", 1.0, _OURS, curve=True),
     Row("ours_rep", f"ours (full), DDIM-5, 20 representatives of {REP_DRAW} (selection from M samples)", "folds",
         1.0, _OURS, ddim_steps=5, draw=REP_DRAW),
-    Row("new_ddim", "new recipe (full), DDIM-5", "folds_new", 1.0, _NEW, ddim_steps=5),
+    Row("new_ddim", "new recipe (full), DDIM-5 (the shipped recipe and sampler)", "folds_new", 1.0, _NEW,
+        curve=True, ddim_steps=5),
     Row("new_ng_ddim", "new recipe, no guidance, DDIM-5", "folds_new", 0.0, _NEW, ddim_steps=5),
     Row("long_ddim", "new recipe, 4x steps (full), DDIM-5", "folds_long", 1.0, _LONG, ddim_steps=5),
     Row("long_ng_ddim", "new recipe, 4x steps, no guidance, DDIM-5", "folds_long", 0.0, _LONG, ddim_steps=5),
@@ -105,7 +106,7 @@ ROWS = (
 )
 BY_KEY = {r.key: r for r in ROWS}
 BASELINE_KEYS = ("cv", "cvs")  # computed inside every model row's cells
-EXAMPLE_ROWS = ("long_ddim", "new_ddim", "ours_ddim", "ours")  # whose samples the example figure shows, first selected
+EXAMPLE_ROWS = ("new_ddim", "long_ddim", "ours_ddim", "ours")  # whose samples the example figure shows, first selected
 
 
 def load_model(path: Path):
