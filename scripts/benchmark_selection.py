@@ -26,7 +26,6 @@ import argparse
 import json
 import platform
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -38,6 +37,7 @@ from model.data.splits import SCENES
 from model.evaluate import EvalSpec, forecast_instants, scene_instants
 from model.loading import load_forecaster
 from model.metrics import min_ade_fde, multimodality
+from model.reports import provenance
 from model.representatives import representatives
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -121,7 +121,7 @@ def main() -> int:
                     else float(np.mean([v[k] for v in per_scene.values()])) for k in ("ade", "fde", "multimodality",
                                                                                        "sample_feasibility")}
             rows.append({"method": method, "M": m, "per_scene": per_scene, "average": mean})
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    commit = provenance.commit()
     hashes = {s: json.loads((Path(args.folds) / s / "manifest.json").read_text())["bundle_sha256"][:16]
               for s in args.scenes}
     meta = {"command": shlex.join(["python", *sys.argv]), "commit": commit, "bundles": hashes,

@@ -26,7 +26,6 @@ import dataclasses
 import json
 import platform
 import shlex
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -42,6 +41,7 @@ from model.forecaster import Forecaster
 from model.instants import instants
 from model.loading import load_forecaster
 from model.metrics import constant_velocity_sampled, min_ade_fde
+from model.reports import provenance
 
 RESULTS = Path(__file__).resolve().parent.parent / "scripts" / "results"
 
@@ -74,13 +74,6 @@ def rotate_and_move(theta: float, offset: tuple[float, float]) -> Callable[[np.n
     c, s = np.cos(theta), np.sin(theta)
     rot = np.array([[c, -s], [s, c]])
     return lambda p: p @ rot.T + np.asarray(offset)
-
-
-def jitter(sigma: float, seed: int) -> Callable[[Recording], Recording]:
-    def apply(rec: Recording) -> Recording:
-        rng = np.random.default_rng([seed, len(rec.tracks)])
-        return map_tracks(rec, lambda p: p + rng.normal(0.0, sigma, p.shape))
-    return apply
 
 
 # name -> (what it is, the recording transform)
@@ -180,7 +173,7 @@ def main() -> int:
             per_scene[scene] = rows_for(load_forecaster(fold), load_split(args.data_dir, scene, "test"), spec,
                                         args.seeds)
         result["folds"] = {"dir": args.folds, "bundles": hashes, "per_scene": per_scene, "average": average(per_scene)}
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    commit = provenance.commit()
     result.update(commit=commit, machine=f"{platform.machine()}, {torch.get_num_threads()} torch threads",
                   date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), seconds=round(time.time() - started))
     out = Path(args.out_dir)

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from model.reports.provenance import commit
+
 REPO = Path(__file__).resolve().parents[1]
 LOCUSTFILE = REPO / "scripts" / "locustfile.py"
 LOCUST_GRACE_S = 120.0  # locust start-up and shutdown beyond the run's duration before it is killed
@@ -83,7 +85,5 @@ def machine() -> dict:
 
 def provenance(checkpoint: Path) -> dict[str, str]:
     """What a run measured: this checkout's commit and the first 16 hex digits of the checkpoint's weights sha256."""
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                            text=True, check=False).stdout.strip()
     weights = hashlib.sha256((checkpoint / "weights.safetensors").read_bytes()).hexdigest()[:16]
-    return {"commit": commit or "unknown", "weights_sha256": weights}
+    return {"commit": commit(), "weights_sha256": weights}

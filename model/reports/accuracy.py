@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from model.evaluate import EvalSpec, forecast_instants, scene_instants
+from model.reports.provenance import commit
 
 EXAMPLES_PER_SCENE = 2  # example windows per scene in the figure
 EXAMPLE_POOL = 40  # examples: the windows with the largest true displacement in the first this many instants
@@ -134,13 +135,6 @@ def _machine() -> str:
             f"(torch {torch.__version__}, {torch.get_num_threads()} threads)")
 
 
-def _commit() -> str:
-    import subprocess
-
-    run = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-    return run.stdout.strip() or "unknown"
-
-
 def _checkpoints(report: Report) -> str:
     """``folds/eth 1a2b...`` for every fold whose cells are in the tables."""
     seen: dict[str, str] = {}
@@ -176,7 +170,7 @@ def markdown(report: Report, figures: dict[str, str]) -> str:
         "wall time per agent sent (all agents of the requests, scored or not), on the shared machine. "
         "Raw cells: `accuracy.json`.",
     ]
-    out += ["", f"Commit: {_commit()}. Checkpoints (weights sha256, first 16 hex digits): " + _checkpoints(report)]
+    out += ["", f"Commit: {commit()}. Checkpoints (weights sha256, first 16 hex digits): " + _checkpoints(report)]
     not_run = [(r, report.missing[r.key]) for r in report.rows if r.key in report.missing]
     if not_run:
         out += ["", "Not run:", ""] + [f"- {r.label}: {why}" for r, why in not_run]
