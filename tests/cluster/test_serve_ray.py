@@ -28,7 +28,10 @@ pytestmark = pytest.mark.cluster
 KEY = "cluster-test-key"
 AUTH = {"Authorization": f"Bearer {KEY}"}
 LIMITS = {"max_wait_ms": 20, "max_agents": 16, "max_samples": 20}  # the same for both servers
-MAX_ONGOING, MAX_QUEUED = 8, 56  # per replica / in the proxy: 2 x 8 + 56 = 72 requests held at most
+# Per replica / in the proxy: 2 x 8 + 64 = 80 requests held at most. Ray counts a request as queued until it
+# is assigned to a replica and may refuse while earlier ones are still being assigned (router.py says so), so
+# a burst is only sure to be taken whole when it fits the queue alone: 64 concurrent <= MAX_QUEUED.
+MAX_ONGOING, MAX_QUEUED = 8, 64
 
 
 @pytest.fixture(scope="module")
@@ -103,11 +106,12 @@ def test_same_answers_as_the_single_process_server(cluster, single):
 def test_64_concurrent_forecasts_all_answer_200(cluster):
     responses = asyncio.run(burst(cluster.url, [forecast_body(i, agents=1 + i % 3) for i in range(64)]))
     statuses = collections.Counter(getattr(r, "status_code", type(r).__name__) for r in responses)
-    assert statuses == {200: 64}, statuses
+    refusals = collections.Counter(r.json().get("detail") for r in responses if getattr(r, "status_code", 0) != 200)
+    assert statuses == {200: 64}, (statuses, refusals)
 
 
 def test_overload_answers_503_with_retry_after(cluster):
-    # 240 heavy requests at once against at most 72 held: the rest must be refused at once, not queued.
+    # 240 heavy requests at once against at most 80 held: the rest must be refused at once, not queued.
     bodies = [forecast_body(i, agents=4, samples=20, tokens=4) for i in range(240)]
     responses = asyncio.run(burst(cluster.url, bodies))
     statuses = collections.Counter(getattr(r, "status_code", type(r).__name__) for r in responses)
