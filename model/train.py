@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,7 +18,7 @@ from model.codec.chunking import ChunkGeometry
 from model.codec.haq import HAQCodec
 from model.codec.train import roundtrip, train_codec
 from model.config import CodecConfig, DataConfig, InferenceConfig, PolicyConfig, TrainConfig, to_dict
-from model.data.augment import augment_recordings
+from model.data.augment import augment_recordings, jitter_recordings
 from model.data.reader import Recording
 from model.data.splits import load_split, split_files
 from model.data.synthetic import synthetic_recordings
@@ -64,12 +65,14 @@ def job_recordings(job: TrainJob) -> tuple[list[Recording], list[Recording], dic
     return train, val, prov
 
 
-def job_windows(job: TrainJob) -> tuple[Windows, Windows, Windows, Windows, dict]:
+def job_windows(job: TrainJob, recordings: tuple[list[Recording], list[Recording], dict] | None = None
+                ) -> tuple[Windows, Windows, Windows, Windows, dict]:
     """Codec and policy windows: training (variable futures) and 12-step validation, and the provenance.
 
     The policy's windows carry the context ``job.train.train_context`` names; the codec's the recording's.
+    recordings: ``job_recordings(job)`` when the caller already holds them.
     """
-    train_recs, val_recs, prov = job_recordings(job)
+    train_recs, val_recs, prov = job_recordings(job) if recordings is None else recordings
     val_cfg = dataclasses.replace(job.data, future_steps=12, min_future_steps=12)
     stride = 1 if job.data_dir is None else job.train.val_stride
 
@@ -79,9 +82,38 @@ def job_windows(job: TrainJob) -> tuple[Windows, Windows, Windows, Windows, dict
     train, val = make_windows(train_recs, job.data), thin(make_windows(val_recs, val_cfg))
     if job.train.train_context == "recording":
         return train, val, train, val, prov
-    if job.train.train_context != "request":
-        raise ValueError(f"train_context must be 'recording' or 'request', got {job.train.train_context!r}")
-    return train, val, request_windows(train_recs, job.data), thin(request_windows(val_recs, val_cfg)), prov
+    return (train, val, policy_windows(train_recs, job.data, job.train.train_context),
+            thin(policy_windows(val_recs, val_cfg, job.train.train_context)), prov)
+
+
+def policy_windows(recordings: list[Recording], dc: DataConfig, train_context: str) -> Windows:
+    """The policy's windows of ``recordings``, with the recording's context or the service's (``train_context``)."""
+    if train_context == "recording":
+        return make_windows(recordings, dc)
+    if train_context != "request":
+        raise ValueError(f"train_context must be 'recording' or 'request', got {train_context!r}")
+    return request_windows(recordings, dc)
+
+
+def noisy_history_windows(recordings: list[Recording], clean: Windows, dc: DataConfig, train_context: str,
+                          sigma: float) -> Callable[[np.random.Generator], Windows]:
+    """A draw of ``clean`` (the ``policy_windows`` of ``recordings``) as a noisy tracker would have seen it.
+
+    Each call adds N(0, sigma^2) (metres) to every point of every track, then rebuilds the windows: the
+    histories and the history context (from the neighbours' noisy histories too, as the service computes it
+    from what a caller sends) are the noisy ones, the futures (and the future context) stay ``clean``'s.
+    """
+    obs = dc.obs_steps
+
+    def draw(rng: np.random.Generator) -> Windows:
+        noisy = policy_windows(jitter_recordings(recordings, sigma, rng), dc, train_context)
+        # windows depend on the tracks' steps only, never on their positions: the same windows in the same order
+        if noisy.history.shape != clean.history.shape or not np.array_equal(noisy.future_len, clean.future_len):
+            raise RuntimeError("noisy recordings gave other windows than the clean ones")
+        context = np.concatenate([noisy.context[:, :obs], clean.context[:, obs:]], 1)
+        return Windows(noisy.history, clean.future, clean.future_len, context)
+
+    return draw
 
 
 def job_configs(job: TrainJob) -> tuple[DataConfig, CodecConfig, PolicyConfig]:
@@ -97,8 +129,15 @@ def run_training(job: TrainJob) -> Path:
     """Train what ``job.stage`` asks for and write the bundle to ``job.out``; returns its path."""
     torch.manual_seed(job.train.seed)
     t0 = time.time()
-    train, val, policy_train, policy_val, provenance = job_windows(job)
+    recordings = job_recordings(job)
+    train, val, policy_train, policy_val, provenance = job_windows(job, recordings)
     dc, cc, pc = job_configs(job)
+    noisy_train = None
+    if job.train.history_noise_m < 0:
+        raise ValueError(f"history_noise_m must be >= 0, got {job.train.history_noise_m}")
+    if job.train.history_noise_m > 0:  # 0: the policy trains exactly as before the option existed
+        noisy_train = noisy_history_windows(recordings[0], policy_train, dc, job.train.train_context,
+                                            job.train.history_noise_m)
     geo = geometry(dc, cc)
     previous, inference = None, InferenceConfig(**job.inference_changes)
     if job.stage == "policy":
@@ -116,7 +155,7 @@ def run_training(job: TrainJob) -> Path:
     if job.stage in ("policy", "all"):
         table = codec.code_table().double().numpy()
         policy, policy_metrics = train_policy(pc, dc, policy_train, policy_val, table, geo, job.train,
-                                              job.train.encode_beam, job.progress)
+                                              job.train.encode_beam, job.progress, noisy_train)
     seconds = {"codec": t_codec}
     if policy is not None:
         seconds["policy"] = round(time.time() - t0 - (0.0 if job.stage == "policy" else t_codec), 1)

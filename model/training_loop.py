@@ -139,8 +139,12 @@ def lr_scheduler(opt: torch.optim.Optimizer, plan: FitPlan) -> torch.optim.lr_sc
 
 
 def fit(model: nn.Module, train: Split, val: Split, plan: FitPlan, min_history: int, desc: str,
-        progress: bool = True, validate: Callable[[nn.Module], dict] | None = None) -> FitResult:
+        progress: bool = True, validate: Callable[[nn.Module], dict] | None = None,
+        refresh: Callable[[int], Split] | None = None) -> FitResult:
     """Train ``model`` in place and leave it holding the kept epoch's weights, in eval mode.
+
+    ``refresh(epoch)`` gives that epoch's training split instead of ``train`` (a fresh draw of augmented
+    data, e.g. noisy histories); it must not use the loop's generator, so that None changes nothing.
 
     ``validate(m)`` gives an epoch's validation metrics of ``m`` (the EMA copy when ``plan.ema_decay``),
     a dict that names ``plan.select_by``; by default ``{"val_loss": validation_loss(m, val, plan.seed)}``.
@@ -161,7 +165,8 @@ def fit(model: nn.Module, train: Split, val: Split, plan: FitPlan, min_history: 
     bar = tqdm(range(plan.epochs), desc=desc, disable=not progress)
     for epoch in bar:
         t0 = time.time()
-        loss = train_epoch(model, train, opt, rng, plan.batch_size, plan.max_batches, min_history,
+        data = train if refresh is None else refresh(epoch)
+        loss = train_epoch(model, data, opt, rng, plan.batch_size, plan.max_batches, min_history,
                            None if ema is None else lambda: ema.update_parameters(model))
         sched.step()
         metrics = validate(kept)

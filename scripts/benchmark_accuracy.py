@@ -62,6 +62,13 @@ _MLP = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds/{scene} {fold
         "--max-batches 300 --beam 1 --threads 2 --quiet && {py} -m model.cli.main brs --checkpoint {fold}.tmp "
         "--copy-from model/weights/default --default-guidance-scale 1.0 && mv {fold}.tmp {fold}")
 _D64 = _MLP.replace("--denoiser mlp", "--d-model 64")
+# The new recipe's policy, retrained on the codec of its fold with history noise (TrainConfig.history_noise_m).
+NOISE_M = 0.05  # metres: the tracker jitter of scripts/check_unseen.py
+_NOISE = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds_new/{scene} {fold}.tmp && {py} -m model.cli.main "
+          "train --data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --policy-epochs 8 --max-batches 300 "
+          "--beam 1 --threads 1 --quiet --train-context request --augment-copies 1 --select-by val_min_ade "
+          f"--ema-decay 0.995 --history-noise {NOISE_M} && {{py}} -m model.cli.main brs --checkpoint {{fold}}.tmp "
+          "--copy-from model/weights/default --default-guidance-scale 1.0 && mv {fold}.tmp {fold}")
 _BASELINE = ("{py} -m model.cli.main train-baseline --kind {kind} --codec-from {root}/folds/{scene} "
              "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads 2 --quiet")
 
@@ -103,6 +110,7 @@ ROWS = (
         "samples)", "folds_long", 1.0, _LONG, ddim_steps=5, draw=REP_DRAW),
     Row("new_rep", f"new recipe (full), DDIM-5, 20 representatives of {REP_DRAW} (selection from M samples)",
         "folds_new", 1.0, _NEW, ddim_steps=5, draw=REP_DRAW),
+    Row("noise_ddim", f"new recipe + history noise σ={NOISE_M} m, DDIM-5", "folds_noise", 1.0, _NOISE, ddim_steps=5),
 )
 BY_KEY = {r.key: r for r in ROWS}
 BASELINE_KEYS = ("cv", "cvs")  # computed inside every model row's cells

@@ -60,6 +60,9 @@ def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
                    help="extra copies of every training recording, randomly rotated (and mirrored)")
     g.add_argument("--augment-reflect", type=float, default=tc.augment_reflect,
                    help="share of the copies that are mirrored")
+    g.add_argument("--history-noise", dest="history_noise_m", type=float, default=tc.history_noise_m,
+                   metavar="METRES", help="std of Gaussian noise on every observed history point the policy sees "
+                   "(its own and its neighbours', drawn afresh each epoch; the futures stay true; 0: off)")
     g.add_argument("--train-context", choices=("recording", "request"), default=tc.train_context,
                    help="policy context from every track of the recording, or as the service computes it")
     g.add_argument("--select-by", choices=("val_loss", "val_min_ade"), default=tc.select_by,
@@ -73,8 +76,8 @@ def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
                    help="linear warm-up epochs of the policy learning rate")
 
 
-RECIPE_FIELDS = ("augment_copies", "augment_reflect", "train_context", "select_by", "patience", "ema_decay",
-                 "lr_schedule", "lr_warmup_epochs")
+RECIPE_FIELDS = ("augment_copies", "augment_reflect", "history_noise_m", "train_context", "select_by", "patience",
+                 "ema_decay", "lr_schedule", "lr_warmup_epochs")
 
 
 def train_job(args: argparse.Namespace):

@@ -6,6 +6,8 @@ from ``TrainConfig`` and its validation metrics (minADE@K of samples when select
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 
@@ -17,6 +19,8 @@ from model.diffusion.history import window_features
 from model.diffusion.policy import ActionPolicy
 from model.diffusion.selection import SELECT_BY, ValSet, val_min_ade
 from model.training_loop import FitPlan, Split, fit, validation_loss
+
+NOISE_STREAM = 13  # the history noise's own random stream, next to the seed
 
 
 def window_tokens(windows: Windows, table: np.ndarray, geo: ChunkGeometry, max_tokens: int,
@@ -56,22 +60,37 @@ def _validate(model: ActionPolicy, val: Split, val_set: ValSet | None, table: np
 
 
 def train_policy(pc: PolicyConfig, dc: DataConfig, train: Windows, val: Windows, table: np.ndarray,
-                 geo: ChunkGeometry, tc: TrainConfig, beam: int = 1,
-                 progress: bool = True) -> tuple[ActionPolicy, dict]:
+                 geo: ChunkGeometry, tc: TrainConfig, beam: int = 1, progress: bool = True,
+                 noisy_train: Callable[[np.random.Generator], Windows] | None = None) -> tuple[ActionPolicy, dict]:
     """Train a policy; keep the epoch with the best ``tc.select_by`` on val (of the EMA weights when on).
 
-    Stops early after ``tc.patience`` epochs without improvement (0: never).
+    Stops early after ``tc.patience`` epochs without improvement (0: never). ``noisy_train(rng)`` draws
+    ``train`` with noisy histories (``model.train.noisy_history_windows``), a fresh draw each epoch; it is
+    required when ``tc.history_noise_m`` > 0 and must be None otherwise. Validation stays clean.
     """
     if tc.select_by not in SELECT_BY:
         raise ValueError(f"select_by must be one of {SELECT_BY}, got {tc.select_by!r}")
+    if (tc.history_noise_m > 0) != (noisy_train is not None):
+        raise ValueError(f"history_noise_m {tc.history_noise_m} needs noisy training windows, and only it does")
     torch.manual_seed(tc.seed)  # before the policy is built: the seed fixes its initial weights too
     tr, va = policy_split(train, dc, table, geo, pc, beam), policy_split(val, dc, table, geo, pc, beam)
     val_set = None
     if tc.select_by == "val_min_ade":
         val_set = ValSet.build(va.feats, val.history, val.future, val.future_len, 12, tc.select_windows)
     policy = ActionPolicy(pc)
-    policy.normalizer.fit(torch.as_tensor(tr.feats, dtype=torch.float32))
+    policy.normalizer.fit(torch.as_tensor(tr.feats, dtype=torch.float32))  # the clean features' statistics
+    refresh = None
+    if noisy_train is not None:
+        noise_rng = np.random.default_rng([tc.seed, NOISE_STREAM])  # shuffling and truncation keep their stream
+
+        def refresh(epoch: int) -> Split:
+            # The target tokens are encoded again after the *noisy* history: decoded from its last point and
+            # heading, they follow the true future. A caller's tracker sends a noisy last position and the
+            # forecast is anchored there, so the policy learns to reach the true future from noisy inputs;
+            # tokens of the clean anchor would carry the anchor's noise into every forecast.
+            return policy_split(noisy_train(noise_rng), dc, table, geo, pc, beam)
+
     result = fit(policy, tr, va, policy_plan(tc), dc.min_history, "policy", progress,
-                 lambda model: _validate(model, va, val_set, table, geo, tc))
+                 lambda model: _validate(model, va, val_set, table, geo, tc), refresh)
     return policy, {**result.validation(), "best_epoch": result.best["epoch"], "epochs_run": len(result.history),
                     "epochs": result.history}
