@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
+from model.representatives import SELECTIONS as REPRESENTATIVE_SELECTIONS
+
 T = TypeVar("T")
 
 
@@ -144,8 +146,8 @@ SOFT_DECODES = ("table", "code_vector")
 CONTEXT_SOURCES = ("none", "neighbors", "caller")
 PRECISIONS = ("fp32", "bf16")  # the network's arithmetic at serving time (model.diffusion.inference)
 # How representatives are chosen when a request draws more than it returns (model.representatives); "none",
-# the value of bundles written before there was a choice, means the default method, k-medoids.
-SELECTIONS = ("none", "k-medoids")
+# the value of bundles written before there was a choice, means the first method, k-medoids.
+SELECTIONS = ("none", *REPRESENTATIVE_SELECTIONS)
 
 
 @dataclass(frozen=True)

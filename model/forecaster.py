@@ -21,7 +21,7 @@ from model.diffusion.bits import bit2int
 from model.diffusion.inference import InferencePolicy
 from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
 from model.info import ModelInfo, bundle_info
-from model.representatives import select
+from model.representatives import SELECTION, select, selection_method
 from model.scene import scene_features
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default"
@@ -52,7 +52,7 @@ class SceneForecast:
 
 
 def scene_forecast(traj: np.ndarray, tokens: np.ndarray, feas: np.ndarray | None,
-                   req: SceneRequest) -> SceneForecast:
+                   req: SceneRequest, selection: str = SELECTION) -> SceneForecast:
     """The forecast of one request from its A * M drawn rows, agent-major: (R, H, 2), (R, tau), (R,) or None.
 
     With M > num_samples the representatives of each agent's M samples are kept (model.representatives).
@@ -62,7 +62,7 @@ def scene_forecast(traj: np.ndarray, tokens: np.ndarray, feas: np.ndarray | None
     feas = None if feas is None else feas.reshape(shape)
     if req.drawn == req.num_samples:
         return SceneForecast(traj, tokens, feas, np.full(shape, 1.0 / req.num_samples))
-    return SceneForecast(*select(traj, tokens, feas, req.num_samples))
+    return SceneForecast(*select(traj, tokens, feas, req.num_samples, selection))
 
 
 @dataclass(frozen=True)
@@ -238,7 +238,8 @@ class Forecaster:
         for req, (agents, samples) in zip(reqs, counts):
             n = agents * samples
             part = None if feas is None else feas[start:start + n]
-            out.append(scene_forecast(traj[start:start + n], tokens[start:start + n], part, req))
+            out.append(scene_forecast(traj[start:start + n], tokens[start:start + n], part, req,
+                                      selection_method(self.inference.selection)))
             start += n
         return out
 

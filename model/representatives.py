@@ -6,10 +6,24 @@ of the M trajectories covers more of it (MoRE clusters 1000 samples to 20). The 
 at the drawn samples, never at a ground truth, and every representative is one of the drawn samples
 (so its trajectory is still ``decode(history, its tokens)``).
 
-Method ("k-medoids"): farthest-point seeding from the overall medoid, then alternating k-medoids
-(assign every sample to its nearest medoid, move each medoid to the member closest to the rest of its
-cluster) until stable. The distance is the l2 norm over the whole flattened trajectory. It is fully
-deterministic, so the same drawn samples (the same seed) give the same representatives.
+Methods (every one deterministic: the same drawn samples, so the same seed, give the same representatives):
+
+- "k-medoids": farthest-point seeding from the overall medoid, then alternating k-medoids (assign every
+  sample to its nearest medoid, move each medoid to the member closest to the rest of its cluster) until
+  stable. The distance is the l2 norm over the whole flattened trajectory. The seeding reaches the
+  outlying samples first, so rare modes get a representative, and so do stray samples.
+- "k-means": k-means++ seeding (from a fixed generator), Lloyd rounds on the flattened trajectories, and
+  each cluster represented by its member nearest the centroid. Seeding by distance squared, spread by the
+  samples' density, lets the K follow where the mass of the M lies instead of its extremes.
+- "k-means-endpoint": the same on the final positions only (what minFDE scores).
+- "greedy-ade": the K that minimise the M samples' mean distance to their nearest chosen one, with the
+  distance between two samples their average displacement (what minADE scores): greedy build (add the
+  sample that lowers that mean most), then the k-medoids rounds. If the model's samples are distributed
+  like the truth, this K minimises the expected minADE of the forecast.
+
+Each has a "-feasible" variant that chooses among the samples the reachable sets call feasible: a sample
+the guidance could not bring into its reachable set is a poor one to return, and the plain methods'
+spread reaches exactly those outliers (scripts/results/selection.md).
 """
 
 from __future__ import annotations
@@ -17,14 +31,22 @@ from __future__ import annotations
 import numpy as np
 
 SELECTION = "k-medoids"  # the method's name in GET /v1/model
+METHODS = ("k-medoids", "k-means", "k-means-endpoint", "greedy-ade")  # how K are chosen from a set of samples
+FEASIBLE_SUFFIX = "-feasible"  # the same method on the samples the reachable sets call feasible
+SELECTIONS = METHODS + tuple(m + FEASIBLE_SUFFIX for m in METHODS)
+FEASIBLE = 0.5  # a sample counts as feasible at or above this reachability feasibility
 MAX_ITERATIONS = 10  # k-medoids rounds at most; they settle in 2-4 on forecasts
+LLOYD_ROUNDS = 20  # k-means rounds at most
+KMEANS_SEED = 0  # the k-means++ generator's seed: a fixed one keeps the selection a function of the samples
 
 
 def selection_method(selection: str) -> str:
-    """The method an ``InferenceConfig.selection`` names ("none", from older bundles: the default one)."""
-    if selection not in ("none", SELECTION):
-        raise ValueError(f"unknown selection {selection!r}; expected {SELECTION!r}")
-    return SELECTION
+    """The method an ``InferenceConfig.selection`` names ("none", from older bundles: k-medoids)."""
+    if selection == "none":
+        return SELECTION
+    if selection not in SELECTIONS:
+        raise ValueError(f"unknown selection {selection!r}; expected one of {SELECTIONS}")
+    return selection
 
 
 def pairwise_distances(traj: np.ndarray) -> np.ndarray:
@@ -33,6 +55,25 @@ def pairwise_distances(traj: np.ndarray) -> np.ndarray:
     sq = (flat ** 2).sum(1)
     d2 = sq[:, None] + sq[None, :] - 2.0 * flat @ flat.T
     return np.sqrt(np.clip(d2, 0.0, None))
+
+
+def ade_distances(traj: np.ndarray) -> np.ndarray:
+    """Average displacement (M, M) between every two trajectories (M, T, 2)."""
+    x = traj.astype(np.float64)
+    return np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1)).mean(-1)
+
+
+def _greedy_build(dist: np.ndarray, k: int) -> np.ndarray:
+    """k seed indices: each the sample that lowers the total distance to the nearest chosen one most."""
+    chosen = [int(np.argmin(dist.sum(1)))]
+    nearest = dist[chosen[0]].copy()
+    for _ in range(k - 1):
+        gain = np.clip(nearest[None, :] - dist, 0.0, None).sum(1)  # (M,) what adding each candidate saves
+        gain[chosen] = -1.0
+        nxt = int(np.argmax(gain))
+        chosen.append(nxt)
+        nearest = np.minimum(nearest, dist[nxt])
+    return np.asarray(chosen)
 
 
 def _farthest_points(dist: np.ndarray, k: int) -> np.ndarray:
@@ -64,30 +105,98 @@ def _k_medoids(dist: np.ndarray, medoids: np.ndarray) -> tuple[np.ndarray, np.nd
     return medoids, cluster
 
 
-def representatives(traj: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+def _k_means(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """k-means++ then Lloyd on points (M, D); returns each cluster's member nearest its centroid (K,) and
+    every sample's cluster (M,)."""
+    x = points.astype(np.float64)
+    rng = np.random.default_rng(KMEANS_SEED)
+    centres = [x[int(np.argmin(((x - x.mean(0)) ** 2).sum(1)))]]  # the sample nearest the mean starts
+    d2 = ((x - centres[0]) ** 2).sum(1)
+    for _ in range(k - 1):
+        total = d2.sum()
+        nxt = int(rng.choice(len(x), p=d2 / total)) if total > 0 else int(np.argmax(d2))
+        centres.append(x[nxt])
+        d2 = np.minimum(d2, ((x - x[nxt]) ** 2).sum(1))
+    c = np.stack(centres)
+    cluster = np.zeros(len(x), dtype=np.int64)
+    for _ in range(LLOYD_ROUNDS):
+        dist = ((x[:, None, :] - c[None]) ** 2).sum(-1)  # (M, K)
+        new_cluster = dist.argmin(1)
+        counts = np.bincount(new_cluster, minlength=k)
+        sums = np.zeros_like(c)
+        np.add.at(sums, new_cluster, x)
+        filled = counts > 0  # an empty cluster keeps its centre
+        c[filled] = sums[filled] / counts[filled, None]
+        if np.array_equal(new_cluster, cluster):
+            break
+        cluster = new_cluster
+    dist = ((x[:, None, :] - c[None]) ** 2).sum(-1)
+    cluster = dist.argmin(1)
+    member = cluster[None, :] == np.arange(k)[:, None]  # (K, M)
+    chosen = np.where(member, dist.T, np.inf).argmin(1)
+    empty = ~member.any(1)  # duplicates left a cluster empty: its nearest sample overall stands in
+    chosen[empty] = dist[:, empty].argmin(0)
+    return chosen, cluster
+
+
+def _chosen(traj: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """One base method's K chosen indices (K,) and every sample's cluster (M,), for M > K samples."""
+    if method == "k-medoids":
+        dist = pairwise_distances(traj)
+        return _k_medoids(dist, _farthest_points(dist, k))
+    if method == "greedy-ade":
+        dist = ade_distances(traj)
+        return _k_medoids(dist, _greedy_build(dist, k))
+    points = traj[:, -1] if method == "k-means-endpoint" else traj.reshape(len(traj), -1)
+    return _k_means(points, k)
+
+
+def _nearest(traj: np.ndarray, chosen: np.ndarray, method: str) -> np.ndarray:
+    """The cluster (M,) of every sample: the index into ``chosen`` of its nearest one, in the method's distance."""
+    x, c = traj.astype(np.float64), traj[chosen].astype(np.float64)
+    step = np.sqrt(((x[:, None] - c[None]) ** 2).sum(-1))  # (M, K, T)
+    if method == "greedy-ade":
+        return step.mean(-1).argmin(1)
+    if method == "k-means-endpoint":
+        return step[..., -1].argmin(1)
+    return (step ** 2).sum(-1).argmin(1)  # the l2 of the flattened trajectory
+
+
+def representatives(traj: np.ndarray, k: int, method: str = SELECTION,
+                    feasibility: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Indices (K,) of K representatives of trajectories (M, T, 2) and their weights (K,).
 
     A weight is the share of the M samples nearest to that representative; the weights sum to 1 and
     come in decreasing order (ties keep the order of selection). With M == K every sample is its own
-    representative, in the drawn order, with weight 1/K.
+    representative, in the drawn order, with weight 1/K. ``method`` is one of SELECTIONS: a "-feasible"
+    one chooses among the samples whose ``feasibility`` (M,) is at least FEASIBLE when K of them are (else
+    among all, as does a model without reachable sets), and weighs by all M.
     """
     m = len(traj)
+    if method not in SELECTIONS:
+        raise ValueError(f"unknown selection {method!r}; expected one of {SELECTIONS}")
     if not 1 <= k <= m:
         raise ValueError(f"cannot choose {k} representatives of {m} samples")
     if k == m:
         return np.arange(m), np.full(m, 1.0 / m)
-    dist = pairwise_distances(traj)
-    medoids, cluster = _k_medoids(dist, _farthest_points(dist, k))
+    base = method.removesuffix(FEASIBLE_SUFFIX)
+    ok = None if feasibility is None or base == method else np.nonzero(feasibility >= FEASIBLE)[0]
+    if ok is not None and k <= len(ok) < m:
+        chosen = ok[_chosen(traj[ok], k, base)[0]]
+        cluster = _nearest(traj, chosen, base)
+    else:
+        chosen, cluster = _chosen(traj, k, base)
     counts = np.bincount(cluster, minlength=k)
     order = np.argsort(-counts, kind="stable")
-    return medoids[order], counts[order] / m
+    return chosen[order], counts[order] / m
 
 
-def select(traj: np.ndarray, tokens: np.ndarray, feasibility: np.ndarray | None,
-           k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+def select(traj: np.ndarray, tokens: np.ndarray, feasibility: np.ndarray | None, k: int,
+           method: str = SELECTION) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
     """Representatives of every agent: inputs (A, M, T, 2), (A, M, tau), (A, M) or None (no reachable sets);
     outputs with K for M, plus the weights (A, K)."""
-    picks = [representatives(t, k) for t in traj]
+    picks = [representatives(t, k, method, None if feasibility is None else f)
+             for t, f in zip(traj, feasibility if feasibility is not None else [None] * len(traj))]
     idx = np.stack([p[0] for p in picks])  # (A, K)
     weights = np.stack([p[1] for p in picks])
     rows = np.arange(len(traj))[:, None]

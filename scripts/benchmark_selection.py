@@ -6,9 +6,10 @@ i.i.d. samples per agent. The first M of a pool are an i.i.d. draw of M, so ever
 every selection method is scored on the same samples without drawing again:
 
 - ``i.i.d.``: the first 20 (what ``draw = 20`` returns);
-- ``k-medoids``: ``model.representatives`` on the M (what ``draw = M`` returns today);
-- ``k-medoids, feasible``: the same on the M samples the reachable sets call feasible (feasibility >= 0.5),
-  when at least 20 are; else on all M.
+- each selection of ``model.representatives`` (``k-medoids``, ``k-means``, ``k-means-endpoint``,
+  ``greedy-ade``) on the M: what ``draw = M`` returns with that ``selection`` in the bundle;
+- the same ``-feasible``: on the M samples the reachable sets call feasible (feasibility >= 0.5), when
+  at least 20 are; else on all M.
 
 The selection never sees the ground truth. Checkpoints: one per scene (``--folds DIR``: leave-one-scene-out,
 so the scene is unseen). The latency of each M is measured by ``scripts/benchmark_draw.py``; compute grows
@@ -38,29 +39,43 @@ from model.evaluate import EvalSpec, forecast_instants, scene_instants
 from model.loading import load_forecaster
 from model.metrics import min_ade_fde, multimodality
 from model.reports import provenance
-from model.representatives import representatives
+from model.representatives import SELECTIONS, representatives
 
 RESULTS = Path(__file__).resolve().parent / "results"
 K = 20
-FEASIBLE = 0.5  # a sample counts as feasible at or above this reachability feasibility
 
 
 def choose(method: str, traj: np.ndarray, feas: np.ndarray | None) -> np.ndarray:
     """Indices (K,) of the K samples ``method`` keeps out of one agent's M (M, T, 2)."""
-    if method == "i.i.d.":
-        return np.arange(K)
-    if method == "k-medoids, feasible" and feas is not None:
-        ok = np.nonzero(feas >= FEASIBLE)[0]
-        if len(ok) >= K:
-            return ok[representatives(traj[ok], K)[0]]
-    return representatives(traj, K)[0]
+    return np.arange(K) if method == "i.i.d." else representatives(traj, K, method, feas)[0]
 
 
-METHODS = ("i.i.d.", "k-medoids", "k-medoids, feasible")
+METHODS = ("i.i.d.", *SELECTIONS)
 
 
 def pools(fc, scene: str, args: argparse.Namespace, seed: int):
-    """(truth (N, T, 2), pool trajectories (N, P, T, 2), pool feasibility (N, P) or None) of a scene."""
+    """(truth (N, T, 2), pool trajectories (N, P, T, 2), pool feasibility (N, P) or None) of a scene.
+
+    With ``--pool-cache`` a pool is drawn once and kept (keyed by everything that makes it), so a new
+    selection method is scored on the same samples in seconds."""
+    cache = None
+    if args.pool_cache:
+        bundle = json.loads((Path(args.folds) / scene / "manifest.json").read_text())["bundle_sha256"][:16]
+        cache = Path(args.pool_cache) / (f"{scene}_{bundle}_p{args.pool}_i{args.max_instants}_t{args.future_steps}"
+                                         f"_d{args.ddim_steps}_s{seed}.npz")
+        if cache.is_file():
+            got = np.load(cache)
+            return got["truth"], got["traj"], got["feas"] if "feas" in got else None
+    truth, traj, feas = _draw_pools(fc, scene, args, seed)
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        extra = {} if feas is None else {"feas": feas}
+        np.savez(cache.with_suffix(".tmp.npz"), truth=truth, traj=traj, **extra)
+        cache.with_suffix(".tmp.npz").replace(cache)  # a killed run leaves no half-written pool
+    return truth, traj, feas
+
+
+def _draw_pools(fc, scene: str, args: argparse.Namespace, seed: int):
     spec = EvalSpec(future_steps=args.future_steps, num_samples=args.pool, seed=seed, max_instants=args.max_instants,
                     batch_agents=max(1, 256 * K // args.pool))
     w, samples, feas = forecast_instants(fc, scene_instants(fc, args.data_dir, scene, spec), spec, progress=True)
@@ -90,6 +105,9 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out-dir", default=str(RESULTS))
+    parser.add_argument("--methods", nargs="+", choices=METHODS[1:], default=list(METHODS[1:]),
+                        help="selections scored beside i.i.d.")
+    parser.add_argument("--pool-cache", default="", help="folder that keeps drawn pools for later runs (\"\": none)")
     args = parser.parse_args()
     if max(args.draws) > args.pool or min(args.draws) < K:
         parser.error(f"--draws must lie in [{K}, --pool]")
@@ -98,11 +116,11 @@ def main() -> int:
     cells: dict[str, dict] = {}
     for scene in args.scenes:
         fc = load_forecaster(Path(args.folds) / scene)
-        fc.ddim_steps = args.ddim_steps or None
+        fc.ddim_steps = args.ddim_steps or None  # pools() draws only when its cache misses
         for seed in args.seeds:
             truth, traj, feas = pools(fc, scene, args, seed)
             for m in args.draws:
-                for method in METHODS:
+                for method in ("i.i.d.", *args.methods):
                     if (method == "i.i.d.") != (m == K):  # at M = K every selection keeps all K
                         continue
                     cells[f"{scene}|{method}|M={m}|seed={seed}"] = score(truth, traj, feas, method, m, seed)
@@ -110,7 +128,7 @@ def main() -> int:
                                                       for k, v in cells.items() if k.startswith(f"{scene}|")
                                                       and k.endswith(f"seed={seed}")), flush=True)
     rows = []
-    for method in METHODS:
+    for method in ("i.i.d.", *args.methods):
         for m in ([K] if method == "i.i.d." else [d for d in args.draws if d > K]):
             per_scene = {}
             for scene in args.scenes:
@@ -159,7 +177,7 @@ def _figure(rows: list[dict], path: Path) -> str | None:
     except ImportError:  # the figure is optional; the table is the result
         return None
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    for method in METHODS[1:]:
+    for method in sorted({r["method"] for r in rows} - {"i.i.d."}):
         pts = [(r["M"], r["average"]["fde"]) for r in rows if r["method"] == method]
         ax.plot(*zip(*pts), marker="o", label=method)
     iid = next(r for r in rows if r["method"] == "i.i.d.")

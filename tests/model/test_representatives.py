@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from model.forecaster import SceneRequest
-from model.representatives import representatives
+from model.representatives import FEASIBLE, METHODS, SELECTIONS, ade_distances, representatives
 
 
 def _two_modes(n_left, n_right, seed=0):
@@ -16,33 +16,76 @@ def _two_modes(n_left, n_right, seed=0):
     return np.stack(trajs)
 
 
-def test_weights_are_cluster_shares_in_decreasing_order():
+@pytest.mark.parametrize("method", SELECTIONS)
+def test_weights_are_cluster_shares_in_decreasing_order(method):
     traj = _two_modes(30, 10)
-    idx, w = representatives(traj, 2)
+    idx, w = representatives(traj, 2, method)
     assert w.tolist() == [0.75, 0.25]
     assert traj[idx[0], -1, 1] > 0 > traj[idx[1], -1, 1]  # one representative per mode, the larger first
 
 
-def test_representatives_are_drawn_samples_that_cover_the_modes():
+@pytest.mark.parametrize("method", METHODS)
+def test_representatives_are_drawn_samples_that_cover_the_modes(method):
     traj = _two_modes(95, 5, seed=1)
-    idx, w = representatives(traj, 5)
+    idx, w = representatives(traj, 5, method)
     assert len(set(idx.tolist())) == 5 and np.isclose(w.sum(), 1.0) and (np.diff(w) <= 0).all()
     # the rare mode (5 % of the draws) still gets a representative
     assert (traj[idx, -1, 1] < 0).any()
+    again = representatives(traj.copy(), 5, method)  # a function of the samples alone
+    assert again[0].tolist() == idx.tolist() and again[1].tolist() == w.tolist()
 
 
-def test_draw_equal_to_k_keeps_every_sample_in_order():
+@pytest.mark.parametrize("method", SELECTIONS)
+def test_draw_equal_to_k_keeps_every_sample_in_order(method):
     traj = _two_modes(3, 2)
-    idx, w = representatives(traj, 5)
+    idx, w = representatives(traj, 5, method)
     assert idx.tolist() == [0, 1, 2, 3, 4] and np.allclose(w, 0.2)
 
 
-def test_duplicates_and_bad_k():
+@pytest.mark.parametrize("method", METHODS)
+def test_duplicates_and_bad_k(method):
     traj = np.repeat(_two_modes(1, 1), 4, axis=0)  # 2 distinct trajectories, 8 samples
-    idx, w = representatives(traj, 3)
+    idx, w = representatives(traj, 3, method)
     assert np.isclose(w.sum(), 1.0) and (np.diff(w) <= 0).all() and w[-1] == 0.0
     with pytest.raises(ValueError):
-        representatives(traj, 9)
+        representatives(traj, 9, method)
+    with pytest.raises(ValueError, match="unknown selection"):
+        representatives(traj, 3, "k-nearest")
+
+
+def _expected_min_ade(traj, idx):
+    """The mean over the samples (as if each were the truth) of the best of the chosen ones' ADE."""
+    return ade_distances(traj)[:, idx].min(1).mean()
+
+
+def test_greedy_ade_beats_the_first_k_and_the_farthest_points_on_its_objective():
+    rng = np.random.default_rng(3)
+    # one wide cloud of walks with a few stray samples far out (what the policy draws on a fast walker)
+    t = np.arange(1, 13)[:, None]
+    heading = rng.normal(0, 0.3, 200)
+    traj = t[None] * np.stack([np.cos(heading), np.sin(heading)], 1)[:, None] * rng.uniform(0.3, 0.6, (200, 1, 1))
+    traj[:6] *= 3.0
+    greedy = _expected_min_ade(traj, representatives(traj, 20, "greedy-ade")[0])
+    assert greedy < 0.9 * _expected_min_ade(traj, np.arange(20))
+    assert greedy < _expected_min_ade(traj, representatives(traj, 20, "k-medoids")[0])
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_feasible_variant_returns_only_feasible_samples_and_weighs_all(method):
+    traj = _two_modes(30, 10)
+    feas = np.ones(40)
+    feas[30:] = 0.1  # the whole second mode is infeasible
+    idx, w = representatives(traj, 3, method + "-feasible", feas)
+    assert (feas[idx] >= FEASIBLE).all() and np.isclose(w.sum(), 1.0) and (np.diff(w) <= 0).all()
+    assert (traj[idx, -1, 1] > 0).all()
+    assert w.max() >= 10 / 40  # the infeasible mode's samples still count, toward their nearest representative
+    # fewer feasible samples than K, or no feasibility at all: chosen among every sample, like the base method
+    few = np.zeros(40)
+    few[:2] = 1.0
+    for f in (few, None):
+        got = representatives(traj, 3, method + "-feasible", f)
+        base = representatives(traj, 3, method)
+        assert got[0].tolist() == base[0].tolist() and got[1].tolist() == base[1].tolist()
 
 
 def _scene(agents=3):
@@ -89,3 +132,22 @@ def test_the_bundle_default_draw_applies_to_requests_without_one(tiny_checkpoint
     explicit = fc.forecast([SceneRequest(_scene(), 4, 3, 0.0, 21, draw=30)])[0]
     np.testing.assert_array_equal(implicit.tokens, explicit.tokens)
     assert not np.allclose(implicit.weights, 0.25)
+
+
+def test_the_bundle_selection_chooses_the_representatives(tiny_reach_checkpoint):
+    import dataclasses
+
+    from model.forecaster import Forecaster
+
+    fc = Forecaster.load(tiny_reach_checkpoint)
+    req = SceneRequest(_scene(), 4, 3, 1.0, 21, draw=40)
+    drawn = fc.forecast([SceneRequest(req.histories, 40, 3, 1.0, 21)])[0]
+    fc.inference = dataclasses.replace(fc.inference, selection="greedy-ade-feasible")
+    assert fc.info.selection == "greedy-ade-feasible"
+    out = fc.forecast([req])[0]
+    for i in range(3):
+        idx, w = representatives(drawn.trajectories[i], 4, "greedy-ade-feasible", drawn.feasibility[i])
+        np.testing.assert_array_equal(out.tokens[i], drawn.tokens[i, idx])
+        np.testing.assert_allclose(out.weights[i], w)
+    with pytest.raises(ValueError, match="selection"):
+        dataclasses.replace(fc.inference, selection="k-nearest")
