@@ -18,7 +18,8 @@ about linearly in M.
     python scripts/benchmark_selection.py --data-dir ../shared/data/eth_ucy --folds runs/folds_long \\
         [--scenes eth hotel] [--pool 1000] [--draws 20 50 100 200 500 1000] [--max-instants 100] [--seeds 0 1 2]
 
-Writes ``scripts/results/selection.json``, ``selection.md`` and ``selection_minfde.png``.
+Writes ``scripts/results/selection.json``, ``selection.md`` and ``selection_minfde.png`` (``selection_24.*``
+for ``--future-steps 24``).
 """
 
 from __future__ import annotations
@@ -146,7 +147,8 @@ def main() -> int:
             "machine": f"{platform.machine()}, {args.threads} torch threads",
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seconds": round(time.time() - started)}
     out = Path(args.out_dir)
-    (out / "selection.json").write_text(json.dumps({**meta, "rows": rows, "cells": cells}, indent=1))
+    stem = "selection" if args.future_steps == 12 else f"selection_{args.future_steps}"
+    (out / f"{stem}.json").write_text(json.dumps({**meta, "rows": rows, "cells": cells}, indent=1))
     lines = ["# minADE/minFDE@20 against M and the selection of the 20 (generated)", "",
              f"`{meta['command']}`  ",
              f"Commit {commit}, {meta['machine']}, {meta['date']}, {meta['seconds']} s. Fold bundles {hashes}. "
@@ -161,10 +163,10 @@ def main() -> int:
         feas = "n/a" if a["sample_feasibility"] is None else f"{a['sample_feasibility']:.3f}"
         lines.append(f"| {r['method']} | {r['M']} | {cellv} | {a['ade']:.3f}/{a['fde']:.3f} | "
                      f"{a['multimodality']:.2f} | {feas} |")
-    figure = _figure(rows, out / "selection_minfde.png")
+    figure = _figure(rows, out / f"{stem}_minfde.png")
     if figure:
         lines += ["", f"![minFDE@20 against M]({figure})"]
-    (out / "selection.md").write_text("\n".join(lines) + "\n")
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
 
