@@ -46,31 +46,31 @@ FIRST_H = 4  # shortest horizon (steps) of the ADE-vs-horizon curve
 
 # Training commands of the rows (run by --train for missing folds, from the repository root). Placeholders:
 # {data} data dir, {root} folds root, {out} the row's folder, {fold} the fold's folder, {scene} the scene,
-# {py} this interpreter (python -m model.cli.main is the `reachcast` of this checkout).
+# {py} this interpreter (python -m model.cli.main is the `reachcast` of this checkout), {threads} --threads.
 _OURS = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.sh {data} {out} --codec-epochs 20 "
-         "--max-batches 300 --policy-epochs 8 --beam 1 --threads 2")  # trains every missing fold of {out}
+         "--max-batches 300 --policy-epochs 8 --beam 1 --threads {threads}")  # trains every missing fold of {out}
 # The measured recipe options on the same budget (scripts/results/accuracy.md).
 _NEW = _OURS + " --train-context request --augment-copies 1 --select-by val_min_ade --ema-decay 0.995"
 # The new recipe on about four times the policy steps (16 epochs of at most 600 batches, early stop after 5
 # without a better val minADE, one warm-up epoch) and the default codec epochs: about 15 minutes a fold.
 _LONG = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.sh {data} {out} --codec-epochs 40 "
-         "--max-batches 600 --policy-epochs 16 --patience 5 --lr-warmup-epochs 1 --beam 1 --threads 2 "
+         "--max-batches 600 --policy-epochs 16 --patience 5 --lr-warmup-epochs 1 --beam 1 --threads {threads} "
          "--train-context request --augment-copies 1 --select-by val_min_ade --ema-decay 0.995")
 REP_DRAW = 200  # M of the representatives' rows: 20 representatives of 200 drawn samples
 _MLP = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds/{scene} {fold}.tmp && {py} -m model.cli.main "
         "train --data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --denoiser mlp --policy-epochs 8 "
-        "--max-batches 300 --beam 1 --threads 2 --quiet && {py} -m model.cli.main brs --checkpoint {fold}.tmp "
+        "--max-batches 300 --beam 1 --threads {threads} --quiet && {py} -m model.cli.main brs --checkpoint {fold}.tmp "
         "--copy-from model/weights/default --default-guidance-scale 1.0 && mv {fold}.tmp {fold}")
 _D64 = _MLP.replace("--denoiser mlp", "--d-model 64")
 # The new recipe's policy, retrained on the codec of its fold with history noise (TrainConfig.history_noise_m).
 NOISE_M = 0.05  # metres: the tracker jitter of scripts/check_unseen.py
 _NOISE = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds_new/{scene} {fold}.tmp && {py} -m model.cli.main "
           "train --data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --policy-epochs 8 --max-batches 300 "
-          "--beam 1 --threads 1 --quiet --train-context request --augment-copies 1 --select-by val_min_ade "
+          "--beam 1 --threads {threads} --quiet --train-context request --augment-copies 1 --select-by val_min_ade "
           f"--ema-decay 0.995 --history-noise {NOISE_M} && {{py}} -m model.cli.main brs --checkpoint {{fold}}.tmp "
           "--copy-from model/weights/default --default-guidance-scale 1.0 && mv {fold}.tmp {fold}")
 _BASELINE = ("{py} -m model.cli.main train-baseline --kind {kind} --codec-from {root}/folds/{scene} "
-             "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads 2 --quiet")
+             "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads {threads} --quiet")
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,7 @@ def train_missing(args: argparse.Namespace, rows: list[Row]) -> None:
             if fold in done or present(fold) or not row.train:
                 continue
             cmd = row.train.format(data=args.data_dir, root=args.folds_root, out=Path(args.folds_root) / row.folds,
-                                   fold=fold, scene=scene, py=shlex.quote(sys.executable))
+                                   fold=fold, scene=scene, py=shlex.quote(sys.executable), threads=args.threads)
             print(f"[train] {row.label} / {scene}: {cmd}", flush=True)
             rc = subprocess.run(cmd, shell=True, cwd=REPO, env=env).returncode
             done.add(fold)
