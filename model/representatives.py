@@ -29,6 +29,7 @@ spread reaches exactly those outliers (scripts/results/selection.md).
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 SELECTION = "k-medoids"  # the method's name in GET /v1/model
 METHODS = ("k-medoids", "k-means", "k-means-endpoint", "greedy-ade")  # how K are chosen from a set of samples
@@ -50,17 +51,22 @@ def selection_method(selection: str) -> str:
 
 
 def pairwise_distances(traj: np.ndarray) -> np.ndarray:
-    """l2 distances (M, M) between flattened trajectories (M, T, 2), via the Gram matrix."""
-    flat = traj.reshape(len(traj), -1).astype(np.float64)
-    sq = (flat ** 2).sum(1)
-    d2 = sq[:, None] + sq[None, :] - 2.0 * flat @ flat.T
-    return np.sqrt(np.clip(d2, 0.0, None))
+    """l2 distances (M, M) between flattened trajectories (M, T, 2)."""
+    flat = torch.from_numpy(np.ascontiguousarray(traj.reshape(len(traj), -1), dtype=np.float64))
+    return _cdist(flat, flat)
+
+
+def _cdist(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
+    """Euclidean distances of (..., M, D) and (..., N, D) as float64 numpy. Torch's kernel, not numpy's: it
+    keeps to the process's torch threads (numpy's BLAS spins its own and stalls on a busy machine), and the
+    direct form, not the Gram matrix, so equal samples are at exactly 0."""
+    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist").numpy()
 
 
 def ade_distances(traj: np.ndarray) -> np.ndarray:
     """Average displacement (M, M) between every two trajectories (M, T, 2)."""
-    x = traj.astype(np.float64)
-    return np.sqrt(((x[:, None] - x[None]) ** 2).sum(-1)).mean(-1)
+    steps = torch.from_numpy(np.ascontiguousarray(traj.transpose(1, 0, 2), dtype=np.float64))  # (T, M, 2)
+    return _cdist(steps, steps).mean(0)
 
 
 def _greedy_build(dist: np.ndarray, k: int) -> np.ndarray:
@@ -153,13 +159,12 @@ def _chosen(traj: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarr
 
 def _nearest(traj: np.ndarray, chosen: np.ndarray, method: str) -> np.ndarray:
     """The cluster (M,) of every sample: the index into ``chosen`` of its nearest one, in the method's distance."""
-    x, c = traj.astype(np.float64), traj[chosen].astype(np.float64)
-    step = np.sqrt(((x[:, None] - c[None]) ** 2).sum(-1))  # (M, K, T)
     if method == "greedy-ade":
-        return step.mean(-1).argmin(1)
-    if method == "k-means-endpoint":
-        return step[..., -1].argmin(1)
-    return (step ** 2).sum(-1).argmin(1)  # the l2 of the flattened trajectory
+        steps = torch.from_numpy(np.ascontiguousarray(traj.transpose(1, 0, 2), dtype=np.float64))  # (T, M, 2)
+        return _cdist(steps, steps[:, chosen]).mean(0).argmin(1)
+    points = traj[:, -1] if method == "k-means-endpoint" else traj.reshape(len(traj), -1)
+    x = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float64))
+    return _cdist(x, x[chosen]).argmin(1)  # k-medoids and k-means: the l2 of the flattened trajectory
 
 
 def representatives(traj: np.ndarray, k: int, method: str = SELECTION,
