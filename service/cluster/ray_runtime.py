@@ -24,6 +24,10 @@ PROXY_CALLBACK = "service.cluster.proxy:proxy_middlewares"
 PROXY_CALLBACK_VAR = "RAY_SERVE_HTTP_PROXY_CALLBACK_IMPORT_PATH"
 CONNECT_TIMEOUT_S = 5.0  # a head node that does not accept a TCP connection in this long is not there
 INSTALL_HINT = "pip install 'reachcast[cluster]'"
+# Serve gives a new HTTP proxy 5 s to answer its ready check (10 s its health check), three times, then kills
+# it; serve.start then fails. A proxy process that starts on a busy 2-core node (replicas warming up beside
+# it) can take longer than that, so a cluster started here allows 30 s unless the caller set them.
+PROXY_CHECK_DEFAULTS = {"RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S": "30", "RAY_SERVE_PROXY_HEALTH_CHECK_TIMEOUT_S": "30"}
 
 
 class RayMissing(RuntimeError):
@@ -41,10 +45,12 @@ def require_ray() -> ModuleType:
 
 
 def local_cluster_env() -> dict[str, str]:
-    """Variables a local cluster's processes must inherit: the proxy's middleware and this source tree."""
+    """Variables a local cluster's processes must inherit: the proxy's middleware, this source tree, and
+    proxy check timeouts for small busy nodes (each kept where the environment already sets it)."""
     path = os.environ.get("PYTHONPATH", "")
     parts = [str(SOURCE_ROOT), *[p for p in path.split(os.pathsep) if p and p != str(SOURCE_ROOT)]]
-    return {PROXY_CALLBACK_VAR: PROXY_CALLBACK, "PYTHONPATH": os.pathsep.join(parts)}
+    checks = {k: os.environ.get(k, v) for k, v in PROXY_CHECK_DEFAULTS.items()}
+    return {PROXY_CALLBACK_VAR: PROXY_CALLBACK, "PYTHONPATH": os.pathsep.join(parts), **checks}
 
 
 def connect(options: ClusterOptions) -> bool:

@@ -86,3 +86,15 @@ def test_autoscaling_options_become_rays_config():
     # Only an upper bound given: at least one replica, at most that bound, the target half the replica's queue.
     assert ClusterOptions(max_replicas=3, max_ongoing_requests=10).autoscaling_config() == {
         "min_replicas": 1, "max_replicas": 3, "initial_replicas": 1, "target_ongoing_requests": 5.0}
+
+
+def test_cluster_processes_get_patient_proxy_checks_unless_set(monkeypatch):
+    from service.cluster.ray_runtime import PROXY_CHECK_DEFAULTS, local_cluster_env
+
+    for name in PROXY_CHECK_DEFAULTS:
+        monkeypatch.delenv(name, raising=False)
+    env = local_cluster_env()
+    assert {k: env[k] for k in PROXY_CHECK_DEFAULTS} == PROXY_CHECK_DEFAULTS
+    assert all(float(v) > 5.0 for v in PROXY_CHECK_DEFAULTS.values())  # above Serve's own 5 s ready check
+    monkeypatch.setenv("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "7")
+    assert local_cluster_env()["RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S"] == "7"  # the operator's value wins
