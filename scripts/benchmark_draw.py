@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import platform
 import shlex
 import sys
@@ -59,6 +60,7 @@ def main() -> int:
     if args.selection:
         fc.inference = dataclasses.replace(fc.inference, selection=args.selection)
     scale = fc.info.default_guidance_scale
+    load = os.getloadavg()[0]  # other jobs on the cores: absolute times compare only at the same load
     started = time.time()
     times: dict[tuple[int, int], list[float]] = {(a, m): [] for a in args.agents for m in args.draws}
     for a in args.agents:
@@ -74,7 +76,8 @@ def main() -> int:
     med = {f"A={a}|M={m}": float(np.median(t)) for (a, m), t in times.items()}
     meta = {"command": shlex.join(["python", *sys.argv]), "commit": provenance.commit(),
             "checkpoint_sha256": fc.info.checkpoint_sha256[:16], "selection": fc.info.selection,
-            "machine": f"{platform.machine()}, {args.threads} torch threads", "guidance_scale": scale,
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {args.threads} torch threads, load average "
+                       f"{load:.1f} at the start", "guidance_scale": scale,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seconds": round(time.time() - started)}
     out = Path(args.out_dir)
     (out / "draw.json").write_text(json.dumps({**meta, "median_ms": med}, indent=1) + "\n")
