@@ -49,26 +49,32 @@ FIRST_H = 4  # shortest horizon (steps) of the ADE-vs-horizon curve
 # {py} this interpreter (python -m model.cli.main is the `reachcast` of this checkout), {threads} --threads.
 _OURS = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.sh {data} {out} --codec-epochs 20 "
          "--max-batches 300 --policy-epochs 8 --beam 1 --threads {threads}")  # trains every missing fold of {out}
-# The measured recipe options on the same budget (scripts/results/accuracy.md).
-_NEW = _OURS + " --train-context request --augment-copies 1 --select-by val_min_ade --ema-decay 0.995"
+# The measured recipe options (scripts/results/accuracy.md), on the same budget.
+_NEW_RECIPE = "--train-context request --augment-copies 1 --select-by val_min_ade --ema-decay 0.995"
+_NEW = f"{_OURS} {_NEW_RECIPE}"
 # The new recipe on about four times the policy steps (16 epochs of at most 600 batches, early stop after 5
 # without a better val minADE, one warm-up epoch) and the default codec epochs: about 15 minutes a fold.
 _LONG = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.sh {data} {out} --codec-epochs 40 "
-         "--max-batches 600 --policy-epochs 16 --patience 5 --lr-warmup-epochs 1 --beam 1 --threads {threads} "
-         "--train-context request --augment-copies 1 --select-by val_min_ade --ema-decay 0.995")
+         f"--max-batches 600 --policy-epochs 16 --patience 5 --lr-warmup-epochs 1 --beam 1 --threads {{threads}} "
+         f"{_NEW_RECIPE}")
 REP_DRAW = 200  # M of the representatives' rows: 20 representatives of 200 drawn samples
-_MLP = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds/{scene} {fold}.tmp && {py} -m model.cli.main "
-        "train --data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --denoiser mlp --policy-epochs 8 "
-        "--max-batches 300 --beam 1 --threads {threads} --quiet && {py} -m model.cli.main brs --checkpoint {fold}.tmp "
-        "--copy-from model/weights/default --default-guidance-scale 1.0 && mv {fold}.tmp {fold}")
-_D64 = _MLP.replace("--denoiser mlp", "--d-model 64")
+
+
+def _retrained_policy(source: str, options: str) -> str:
+    """A training command that copies the fold ``{root}/<source>/{scene}`` (its codec and data config) and
+    retrains only its policy, 8 epochs of at most 300 batches, with ``options``."""
+    return ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/" + source + "/{scene} {fold}.tmp && {py} -m "
+            "model.cli.main train --data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --policy-epochs 8 "
+            "--max-batches 300 --beam 1 --threads {threads} --quiet " + options + " && {py} -m model.cli.main brs "
+            "--checkpoint {fold}.tmp --copy-from model/weights/default --default-guidance-scale 1.0 && "
+            "mv {fold}.tmp {fold}")
+
+
+_MLP = _retrained_policy("folds", "--denoiser mlp")
+_D64 = _retrained_policy("folds", "--d-model 64")
 # The new recipe's policy, retrained on the codec of its fold with history noise (TrainConfig.history_noise_m).
 NOISE_M = 0.05  # metres: the tracker jitter of scripts/check_unseen.py
-_NOISE = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds_new/{scene} {fold}.tmp && {py} -m model.cli.main "
-          "train --data-dir {data} --scene {scene} --out {fold}.tmp --stage policy --policy-epochs 8 --max-batches 300 "
-          "--beam 1 --threads {threads} --quiet --train-context request --augment-copies 1 --select-by val_min_ade "
-          f"--ema-decay 0.995 --history-noise {NOISE_M} && {{py}} -m model.cli.main brs --checkpoint {{fold}}.tmp "
-          "--copy-from model/weights/default --default-guidance-scale 1.0 && mv {fold}.tmp {fold}")
+_NOISE = _retrained_policy("folds_new", f"{_NEW_RECIPE} --history-noise {NOISE_M}")
 _BASELINE = ("{py} -m model.cli.main train-baseline --kind {kind} --codec-from {root}/folds/{scene} "
              "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads {threads} --quiet")
 
