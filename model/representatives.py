@@ -50,23 +50,28 @@ def selection_method(selection: str) -> str:
     return selection
 
 
-def pairwise_distances(traj: np.ndarray) -> np.ndarray:
-    """l2 distances (M, M) between flattened trajectories (M, T, 2)."""
-    flat = torch.from_numpy(np.ascontiguousarray(traj.reshape(len(traj), -1), dtype=np.float64))
-    return _cdist(flat, flat)
+def _steps(traj: np.ndarray, method: str) -> torch.Tensor:
+    """What a method measures distance on, as (S, M, D) float64: greedy-ade the T positions (T, M, 2) (its
+    distance is the mean over them), k-means-endpoint the final one (1, M, 2), the rest the whole flattened
+    trajectory (1, M, 2T)."""
+    if method == "greedy-ade":
+        x = traj.transpose(1, 0, 2)
+    elif method == "k-means-endpoint":
+        x = traj[None, :, -1]
+    else:
+        x = traj.reshape(1, len(traj), -1)
+    return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float64))
 
 
-def _cdist(a: torch.Tensor, b: torch.Tensor) -> np.ndarray:
-    """Euclidean distances of (..., M, D) and (..., N, D) as float64 numpy. Torch's kernel, not numpy's: it
-    keeps to the process's torch threads (numpy's BLAS spins its own and stalls on a busy machine), and the
-    direct form, not the Gram matrix, so equal samples are at exactly 0."""
-    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist").numpy()
+def distances(traj: np.ndarray, method: str, to: np.ndarray | None = None) -> np.ndarray:
+    """A method's distances (M, N) from every trajectory (M, T, 2) to those indexed by ``to`` (N,; all: M).
 
-
-def ade_distances(traj: np.ndarray) -> np.ndarray:
-    """Average displacement (M, M) between every two trajectories (M, T, 2)."""
-    steps = torch.from_numpy(np.ascontiguousarray(traj.transpose(1, 0, 2), dtype=np.float64))  # (T, M, 2)
-    return _cdist(steps, steps).mean(0)
+    Torch's kernel, not numpy's: it keeps to the process's torch threads (numpy's BLAS spins its own and
+    stalls on a busy machine), in the direct form, not the Gram matrix, so equal samples are at exactly 0.
+    """
+    x = _steps(traj, method)
+    y = x if to is None else x[:, torch.from_numpy(np.asarray(to))]
+    return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist").mean(0).numpy()
 
 
 def _greedy_build(dist: np.ndarray, k: int) -> np.ndarray:
@@ -148,23 +153,12 @@ def _k_means(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
 def _chosen(traj: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarray]:
     """One base method's K chosen indices (K,) and every sample's cluster (M,), for M > K samples."""
     if method == "k-medoids":
-        dist = pairwise_distances(traj)
+        dist = distances(traj, method)
         return _k_medoids(dist, _farthest_points(dist, k))
     if method == "greedy-ade":
-        dist = ade_distances(traj)
+        dist = distances(traj, method)
         return _k_medoids(dist, _greedy_build(dist, k))
-    points = traj[:, -1] if method == "k-means-endpoint" else traj.reshape(len(traj), -1)
-    return _k_means(points, k)
-
-
-def _nearest(traj: np.ndarray, chosen: np.ndarray, method: str) -> np.ndarray:
-    """The cluster (M,) of every sample: the index into ``chosen`` of its nearest one, in the method's distance."""
-    if method == "greedy-ade":
-        steps = torch.from_numpy(np.ascontiguousarray(traj.transpose(1, 0, 2), dtype=np.float64))  # (T, M, 2)
-        return _cdist(steps, steps[:, chosen]).mean(0).argmin(1)
-    points = traj[:, -1] if method == "k-means-endpoint" else traj.reshape(len(traj), -1)
-    x = torch.from_numpy(np.ascontiguousarray(points, dtype=np.float64))
-    return _cdist(x, x[chosen]).argmin(1)  # k-medoids and k-means: the l2 of the flattened trajectory
+    return _k_means(_steps(traj, method)[0].numpy(), k)
 
 
 def representatives(traj: np.ndarray, k: int, method: str = SELECTION,
@@ -188,7 +182,7 @@ def representatives(traj: np.ndarray, k: int, method: str = SELECTION,
     ok = None if feasibility is None or base == method else np.nonzero(feasibility >= FEASIBLE)[0]
     if ok is not None and k <= len(ok) < m:
         chosen = ok[_chosen(traj[ok], k, base)[0]]
-        cluster = _nearest(traj, chosen, base)
+        cluster = distances(traj, base, chosen).argmin(1)  # every sample counts toward its nearest pick
     else:
         chosen, cluster = _chosen(traj, k, base)
     counts = np.bincount(cluster, minlength=k)
@@ -200,8 +194,8 @@ def select(traj: np.ndarray, tokens: np.ndarray, feasibility: np.ndarray | None,
            method: str = SELECTION) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
     """Representatives of every agent: inputs (A, M, T, 2), (A, M, tau), (A, M) or None (no reachable sets);
     outputs with K for M, plus the weights (A, K)."""
-    picks = [representatives(t, k, method, None if feasibility is None else f)
-             for t, f in zip(traj, feasibility if feasibility is not None else [None] * len(traj))]
+    picks = [representatives(t, k, method, None if feasibility is None else feasibility[a])
+             for a, t in enumerate(traj)]
     idx = np.stack([p[0] for p in picks])  # (A, K)
     weights = np.stack([p[1] for p in picks])
     rows = np.arange(len(traj))[:, None]

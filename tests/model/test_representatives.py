@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from model.forecaster import SceneRequest
-from model.representatives import FEASIBLE, METHODS, SELECTIONS, ade_distances, representatives
+from model.representatives import FEASIBLE, METHODS, SELECTIONS, distances, representatives
 
 
 def _two_modes(n_left, n_right, seed=0):
@@ -55,7 +55,7 @@ def test_duplicates_and_bad_k(method):
 
 def _expected_min_ade(traj, idx):
     """The mean over the samples (as if each were the truth) of the best of the chosen ones' ADE."""
-    return ade_distances(traj)[:, idx].min(1).mean()
+    return distances(traj, "greedy-ade")[:, idx].min(1).mean()
 
 
 def test_greedy_ade_beats_the_first_k_and_the_farthest_points_on_its_objective():
