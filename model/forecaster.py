@@ -234,12 +234,11 @@ class Forecaster:
         tokens = bit2int(bits).numpy()
         traj = decode_from(frame, tokens, self.table, self.geo)
         feas = self.reach.feasibility(rows, traj) if rows is not None else None
-        out, start = [], 0
+        out, start, selection = [], 0, selection_method(self.inference.selection)
         for req, (agents, samples) in zip(reqs, counts):
             n = agents * samples
             part = None if feas is None else feas[start:start + n]
-            out.append(scene_forecast(traj[start:start + n], tokens[start:start + n], part, req,
-                                      selection_method(self.inference.selection)))
+            out.append(scene_forecast(traj[start:start + n], tokens[start:start + n], part, req, selection))
             start += n
         return out
 

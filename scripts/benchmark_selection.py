@@ -54,14 +54,13 @@ def choose(method: str, traj: np.ndarray, feas: np.ndarray | None) -> np.ndarray
 METHODS = ("i.i.d.", *SELECTIONS)
 
 
-def pools(fc, scene: str, args: argparse.Namespace, seed: int):
+def pools(fc, scene: str, bundle: str, args: argparse.Namespace, seed: int):
     """(truth (N, T, 2), pool trajectories (N, P, T, 2), pool feasibility (N, P) or None) of a scene.
 
     With ``--pool-cache`` a pool is drawn once and kept (keyed by everything that makes it), so a new
-    selection method is scored on the same samples in seconds."""
+    selection method is scored on the same samples in seconds. ``bundle``: the fold's bundle hash."""
     cache = None
     if args.pool_cache:
-        bundle = json.loads((Path(args.folds) / scene / "manifest.json").read_text())["bundle_sha256"][:16]
         cache = Path(args.pool_cache) / (f"{scene}_{bundle}_p{args.pool}_i{args.max_instants}_t{args.future_steps}"
                                          f"_d{args.ddim_steps}_s{seed}.npz")
         if cache.is_file():
@@ -84,8 +83,7 @@ def _draw_pools(fc, scene: str, args: argparse.Namespace, seed: int):
 
 
 def score(truth: np.ndarray, traj: np.ndarray, feas: np.ndarray | None, method: str, m: int, seed: int) -> dict:
-    picks = np.stack([choose(method, t[:m], None if feas is None else f[:m])
-                      for t, f in zip(traj, feas if feas is not None else [None] * len(traj))])
+    picks = np.stack([choose(method, t[:m], None if feas is None else feas[a, :m]) for a, t in enumerate(traj)])
     rows = np.arange(len(traj))[:, None]
     chosen = traj[rows, picks]
     ade, fde = min_ade_fde(chosen, truth)
@@ -115,13 +113,16 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     started = time.time()
     cells: dict[str, dict] = {}
+    hashes = {s: json.loads((Path(args.folds) / s / "manifest.json").read_text())["bundle_sha256"][:16]
+              for s in args.scenes}
+    scored = ("i.i.d.", *args.methods)
     for scene in args.scenes:
         fc = load_forecaster(Path(args.folds) / scene)
         fc.ddim_steps = args.ddim_steps or None  # pools() draws only when its cache misses
         for seed in args.seeds:
-            truth, traj, feas = pools(fc, scene, args, seed)
+            truth, traj, feas = pools(fc, scene, hashes[scene], args, seed)
             for m in args.draws:
-                for method in ("i.i.d.", *args.methods):
+                for method in scored:
                     if (method == "i.i.d.") != (m == K):  # at M = K every selection keeps all K
                         continue
                     cells[f"{scene}|{method}|M={m}|seed={seed}"] = score(truth, traj, feas, method, m, seed)
@@ -129,7 +130,7 @@ def main() -> int:
                                                       for k, v in cells.items() if k.startswith(f"{scene}|")
                                                       and k.endswith(f"seed={seed}")), flush=True)
     rows = []
-    for method in ("i.i.d.", *args.methods):
+    for method in scored:
         for m in ([K] if method == "i.i.d." else [d for d in args.draws if d > K]):
             per_scene = {}
             for scene in args.scenes:
@@ -141,8 +142,6 @@ def main() -> int:
                                                                                        "sample_feasibility")}
             rows.append({"method": method, "M": m, "per_scene": per_scene, "average": mean})
     commit = provenance.commit()
-    hashes = {s: json.loads((Path(args.folds) / s / "manifest.json").read_text())["bundle_sha256"][:16]
-              for s in args.scenes}
     meta = {"command": shlex.join(["python", *sys.argv]), "commit": commit, "bundles": hashes,
             "machine": f"{platform.machine()}, {args.threads} torch threads",
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seconds": round(time.time() - started)}
