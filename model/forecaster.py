@@ -9,6 +9,7 @@ depend on the others. Trajectories are always ``decode(history, tokens)`` of the
 from __future__ import annotations
 
 import dataclasses
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,13 +19,14 @@ import torch
 from model.bundle import load_model
 from model.codec.chunking import ChunkGeometry, decode_from, encode_search, start_frames
 from model.diffusion.bits import bit2int
-from model.diffusion.inference import InferencePolicy
+from model.diffusion.inference import InferencePolicy, runnable_precision
 from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
 from model.info import ModelInfo, bundle_info
 from model.representatives import SELECTION, select, selection_method
 from model.scene import scene_features
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default"
+logger = logging.getLogger("reachcast.model")
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,7 @@ class Forecaster:
         # it to compare networks, e.g. the policy's own nn.Modules.
         self.net: InferencePolicy | None = None
         self._networks: dict[tuple[str, bool], InferencePolicy] = {}
+        self._fallen_back: set[str] = set()  # precisions this CPU cannot run, already logged
         # Guidance's gradient by hand (the table decoding, model.reach.runtime); benchmarks set False for autograd's.
         self.closed_form_guidance = True
         self.network()  # cast (and compile) at load, not on the first request
@@ -147,13 +150,24 @@ class Forecaster:
     def context_source(self) -> str:
         return self.inference.context_source
 
+    @property
+    def precision(self) -> str:
+        """The arithmetic the network runs at here: the inference config's ``precision``, or ``fp32`` for
+        ``bf16`` on a CPU without bf16 matrix kernels (``runnable_precision``)."""
+        return runnable_precision(self.inference.precision)
+
     def network(self) -> InferencePolicy:
-        """The sampling network at the inference config's ``precision`` and ``compile``, built once per pair.
+        """The sampling network at ``precision`` and the inference config's ``compile``, built once per pair.
 
         Weights are cast once (bf16: AMX matmuls); compilation happens here, for every shape a request can
         need, so a forecast never compiles.
         """
-        key = (self.inference.precision, self.inference.compile)
+        key = (self.precision, self.inference.compile)
+        if key[0] != self.inference.precision and self.inference.precision not in self._fallen_back:
+            self._fallen_back.add(self.inference.precision)  # said once per forecaster
+            logger.warning("this CPU has no bf16 matrix kernels (oneDNN: no AVX-512 bf16 or AMX): the bundle's "
+                           "precision %s runs as %s, the network it was checked against; bf16 would be several "
+                           "times slower here", self.inference.precision, key[0])
         if key not in self._networks:
             net = InferencePolicy(self.policy, *key)
             net.warm_up(self.policy.cfg.max_tokens)
@@ -178,7 +192,7 @@ class Forecaster:
         return bundle_info(self.model.manifest, self.data_cfg, self.inference, kind="reachcast",
                            checkpoint_sha256=self.checkpoint_sha256, chunk_steps=self.geo.chunk_steps,
                            max_tokens=pc.max_tokens, reach=self.reach, codebook_size=self.codec.cfg.codebook_size,
-                           denoiser=pc.denoiser, diffusion_steps=pc.diffusion_steps)
+                           denoiser=pc.denoiser, diffusion_steps=pc.diffusion_steps, precision=self.precision)
 
     # -- forecasting ------------------------------------------------------------------------------
     def _features(self, req: SceneRequest) -> torch.Tensor:

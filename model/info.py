@@ -57,6 +57,9 @@ class ModelInfo:
         "the reachable sets guidance and feasibility use; empty when the model has none"))
     selection: str = field(metadata=doc("how representatives are chosen when draw > num_samples"))
     default_draw: int = field(metadata=doc("samples drawn for a request without draw (0: its num_samples)"))
+    precision: str = field(metadata=doc(
+        '"fp32" | "bf16": the network\'s arithmetic in this process: the bundle\'s inference.precision, '
+        'or "fp32" where the CPU has no bf16 matrix kernels'))
     metrics: Mapping[str, Any] = field(metadata=doc(
         "evaluation results recorded in the checkpoint at training time"))
 
@@ -80,10 +83,11 @@ def reachable_sets(reach: Any) -> tuple[ReachableSet, ...]:
 
 def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: InferenceConfig, *, kind: str,
                 checkpoint_sha256: str, chunk_steps: int, max_tokens: int, reach: Any, codebook_size: int = 0,
-                denoiser: str = "none", diffusion_steps: int = 0) -> ModelInfo:
+                denoiser: str = "none", diffusion_steps: int = 0, precision: str = "fp32") -> ModelInfo:
     """``ModelInfo`` of a loaded bundle: its manifest, data and inference configs, and what the loaded model knows.
 
     ``checkpoint_sha256`` is the bundle's identity hash; without reachable sets the default guidance scale is 0.
+    ``precision``: what the network runs at here (the baselines' networks run in fp32).
     """
     return ModelInfo(
         name=manifest.get("name", kind), kind=kind, version=manifest.get("version", "0"),
@@ -93,4 +97,4 @@ def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: In
         context_source=inference.context_source, denoiser=denoiser, diffusion_steps=diffusion_steps,
         default_guidance_scale=inference.default_guidance_scale if reach is not None else 0.0,
         reachable_sets=reachable_sets(reach), selection=selection_method(inference.selection),
-        default_draw=inference.default_draw, metrics=dict(manifest.get("metrics", {})))
+        default_draw=inference.default_draw, precision=precision, metrics=dict(manifest.get("metrics", {})))

@@ -48,6 +48,28 @@ def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
     return torch.cat([x, x.new_zeros((rows - x.shape[0], *x.shape[1:]))])
 
 
+def native_bf16() -> bool:
+    """True where this CPU has oneDNN's bf16 matrix kernels (AVX-512 with bf16 or AMX; oneDNN's own test).
+
+    Elsewhere (AVX2-only CPUs, e.g. many AMD EPYC and older Xeons) torch multiplies bf16 matrices on a
+    reference path: measured 1.3 GFLOP/s against 43 for fp32 on a 2-core AMD EPYC, 2026-12-18.
+    """
+    return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def runnable_precision(precision: str, native: bool | None = None) -> str:
+    """The precision a bundle's ``precision`` runs at on this CPU: ``fp32`` for ``bf16`` without native bf16
+    kernels (``native``: None asks ``native_bf16``), else itself. ValueError for an unknown precision.
+
+    Why fp32 and not bf16 anyway: without the kernels bf16 is several times slower than fp32 (a 1-agent
+    forecast 3x, 8 agents 6x), and fp32 is the network bf16 was checked against (speed_parity.md).
+    """
+    precision_dtype(precision)
+    if precision == "bf16" and not (native_bf16() if native is None else native):
+        return "fp32"
+    return precision
+
+
 def precision_dtype(precision: str) -> torch.dtype:
     """The matmul dtype of a precision setting; ValueError for an unknown one."""
     if precision not in PRECISIONS or precision not in DTYPES:

@@ -9,7 +9,16 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from model.config import PRECISIONS
-from model.diffusion.inference import DTYPES, EXACT_ROWS, InferencePolicy, bucket_rows, transformer_forward
+from model.diffusion import inference
+from model.diffusion.inference import (
+    DTYPES,
+    EXACT_ROWS,
+    InferencePolicy,
+    bucket_rows,
+    native_bf16,
+    runnable_precision,
+    transformer_forward,
+)
 from model.forecaster import Forecaster, SceneRequest
 
 
@@ -66,14 +75,42 @@ def _scene(seed, agents):
 
 def test_bf16_forecast_does_not_depend_on_the_batch(tiny_checkpoint):
     fc = Forecaster.load(tiny_checkpoint)
-    fc.inference = dataclasses.replace(fc.inference, precision="bf16")
-    assert fc.network().precision == "bf16" and fc.network().denoiser.inp.weight.dtype == torch.bfloat16
+    fc.net = InferencePolicy(fc.policy, "bf16")  # the bf16 network itself, whatever this CPU would choose
+    assert fc.net.denoiser.inp.weight.dtype == torch.bfloat16
     a = SceneRequest(_scene(0, 3), 6, 3, 0.0, 11)
     b = SceneRequest(_scene(1, 40), 8, 3, 0.0, 12)
     alone = fc.forecast([a])[0]
     together = fc.forecast([b, a])[1]
     np.testing.assert_array_equal(alone.tokens, together.tokens)
     np.testing.assert_array_equal(alone.trajectories, together.trajectories)
+
+
+def test_bf16_runs_as_fp32_only_without_native_kernels():
+    assert runnable_precision("bf16", native=True) == "bf16"
+    assert runnable_precision("bf16", native=False) == "fp32"
+    assert runnable_precision("fp32", native=True) == runnable_precision("fp32", native=False) == "fp32"
+    assert runnable_precision("bf16") == ("bf16" if native_bf16() else "fp32")  # this CPU's own answer
+    with pytest.raises(ValueError, match="precision"):
+        runnable_precision("fp8")
+
+
+def test_a_bf16_bundle_on_a_cpu_without_bf16_kernels_serves_the_fp32_network(tiny_checkpoint, monkeypatch,
+                                                                            caplog):
+    fp32 = Forecaster.load(tiny_checkpoint)
+    req = SceneRequest(_scene(2, 4), 6, 3, 0.0, 5)
+    expected = fp32.forecast([req])[0]
+    monkeypatch.setattr(inference, "native_bf16", lambda: False)  # the CPU probe, not the code under test
+    fc = Forecaster.load(tiny_checkpoint)
+    with caplog.at_level("WARNING", logger="reachcast.model"):
+        fc.inference = dataclasses.replace(fc.inference, precision="bf16")  # as set-inference --precision bf16
+        net = fc.network()
+    assert fc.precision == fc.info.precision == "fp32" and net.dtype == torch.float32
+    assert any("no bf16 matrix kernels" in r.getMessage() for r in caplog.records)
+    got = fc.forecast([req])[0]
+    np.testing.assert_array_equal(got.tokens, expected.tokens)
+    np.testing.assert_array_equal(got.trajectories, expected.trajectories)
+    monkeypatch.setattr(inference, "native_bf16", lambda: True)
+    assert fc.precision == fc.info.precision == "bf16" and fc.network().dtype == torch.bfloat16
 
 
 def test_bucket_rows_holds_every_row_with_at_most_a_quarter_more():
