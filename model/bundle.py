@@ -28,7 +28,16 @@ from model.checkpoint import (
     save_bundle,
 )
 from model.codec.haq import HAQCodec
-from model.config import CodecConfig, DataConfig, InferenceConfig, PolicyConfig, ReachConfig, from_dict, to_dict
+from model.config import (
+    INFERENCE_ADDED_KEYS,
+    CodecConfig,
+    DataConfig,
+    InferenceConfig,
+    PolicyConfig,
+    ReachConfig,
+    from_dict,
+    to_dict,
+)
 from model.diffusion.policy import ActionPolicy
 
 REACH_FILE = "reach.safetensors"
@@ -102,9 +111,16 @@ def save_model(path: str | Path, data_cfg: DataConfig, codec: HAQCodec, policy: 
 
 
 def config_of(manifest: dict[str, Any], key: str, cls, path: str | Path):
-    """The frozen config ``cls`` stored under ``configs[key]``; CheckpointError if absent or bad."""
+    """The frozen config ``cls`` stored under ``configs[key]``; CheckpointError if absent or bad.
+
+    An inference config written before one of ``INFERENCE_ADDED_KEYS`` existed reads that key as the value
+    that is what the bundle did then; every other missing key is an error.
+    """
     try:
-        return from_dict(cls, manifest["configs"][key])
+        data = manifest["configs"][key]
+        if cls is InferenceConfig and isinstance(data, dict):
+            data = {**INFERENCE_ADDED_KEYS, **data}
+        return from_dict(cls, data)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {path}: bad or missing config {key!r} ({err})") from None
 
@@ -114,6 +130,9 @@ def check_inference(inference: InferenceConfig, pc: PolicyConfig, path: str | Pa
     if inference.sampler == "ddim" and inference.steps > pc.diffusion_steps:
         raise CheckpointError(f"checkpoint {path}: inference steps must be in [1, {pc.diffusion_steps}] (the policy's "
                               f"diffusion_steps), got {inference.steps}")
+    if inference.final_tokens == "sample" and pc.prediction != "codes":
+        raise CheckpointError(f"checkpoint {path}: inference final_tokens 'sample' needs a policy that predicts codes, "
+                              f"this one predicts {pc.prediction!r}")
     if inference.default_tokens > pc.max_tokens:
         raise CheckpointError(f"checkpoint {path}: inference default_tokens must be <= max_tokens={pc.max_tokens}, "
                               f"got {inference.default_tokens}")

@@ -145,6 +145,12 @@ SAMPLERS = ("ddpm", "ddim")
 SOFT_DECODES = ("table", "code_vector")
 CONTEXT_SOURCES = ("none", "neighbors", "caller")
 PRECISIONS = ("fp32", "bf16")  # the network's arithmetic at serving time (model.diffusion.inference)
+# How the last reverse step turns the denoiser's code distribution into each token (model.diffusion.sampler):
+# "threshold" rounds its expected bits, "sample" draws the code from it.
+FINAL_TOKENS = ("threshold", "sample")
+# Inference keys added to format 2 after bundles were written with it, and the value that is what those
+# bundles did (frozen here, not today's default): a manifest without such a key reads as that value.
+INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold"}
 # How representatives are chosen when a request draws more than it returns (model.representatives); "none",
 # the value of bundles written before there was a choice, means the first method, k-medoids.
 SELECTIONS = ("none", *REPRESENTATIVE_SELECTIONS)
@@ -176,6 +182,7 @@ class InferenceConfig:
     compile: bool = False  # torch.compile the denoiser (inductor; compiled at load, minutes on 2 cores)
     default_draw: int = 0  # samples drawn for a request without `draw` (0: its num_samples)
     selection: str = "none"  # how representatives of the draw are chosen (SELECTIONS; "none": k-medoids)
+    final_tokens: str = "threshold"  # last step: round the expected bits, or "sample" each code (FINAL_TOKENS)
 
     def __post_init__(self):
         problems = list(_inference_problems(self))
@@ -207,6 +214,7 @@ def _inference_problems(c: InferenceConfig):
         _choice("soft_decode", c.soft_decode, SOFT_DECODES),
         _choice("context_source", c.context_source, CONTEXT_SOURCES),
         _choice("precision", c.precision, PRECISIONS), _choice("selection", c.selection, SELECTIONS),
+        _choice("final_tokens", c.final_tokens, FINAL_TOKENS),
     ]
     if not _is_int(c.steps) or c.steps < 0:
         checks.append(f"steps must be an integer >= 0, got {c.steps!r}")

@@ -225,7 +225,8 @@ class Forecaster:
             feats.append(f)
             rows = len(req.histories) * req.drawn
             gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
-            noises.append(SampleNoise.draw(gen, rows, tau, pc.n_bits, pc.diffusion_steps))
+            noises.append(SampleNoise.draw(gen, rows, tau, pc.n_bits, pc.diffusion_steps,
+                                           final=self.inference.final_tokens == "sample"))
             scales.append(torch.full((rows,), float(req.guidance_scale)))
             hists.extend(h for h in req.histories for _ in range(req.drawn))
             counts.append((len(req.histories), req.drawn))

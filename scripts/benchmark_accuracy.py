@@ -20,6 +20,7 @@ are computed on the same windows in the same run. Each (row, scene, horizon, see
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -89,6 +90,13 @@ class Row:
     curve: bool = False  # drawn in the ADE-vs-horizon figure
     ddim_steps: int = 0  # our sampler: 0 for DDPM over all K steps (the paper), else DDIM with this many
     draw: int = 0  # samples drawn per agent, of which num_samples representatives are scored (0: i.i.d.)
+    final_tokens: str = "threshold"  # our sampler's last step (InferenceConfig.final_tokens)
+
+    def configure(self, fc) -> None:
+        """Set this row's sampler on a loaded model (rows sharing a fold share it); baselines have none."""
+        if hasattr(fc, "ddim_steps"):  # our Forecaster
+            fc.ddim_steps = self.ddim_steps or None
+            fc.inference = dataclasses.replace(fc.inference, final_tokens=self.final_tokens)
 
 
 ROWS = (
@@ -110,6 +118,12 @@ ROWS = (
     Row("new_ddim", "new recipe (full), DDIM-5 (the shipped recipe and sampler)", "folds_new", 1.0, _NEW,
         curve=True, ddim_steps=5),
     Row("new_ng_ddim", "new recipe, no guidance, DDIM-5", "folds_new", 0.0, _NEW, ddim_steps=5),
+    Row("new_ddim4", "new recipe (full), DDIM-4", "folds_new", 1.0, _NEW, ddim_steps=4),
+    Row("new_ddim3", "new recipe (full), DDIM-3", "folds_new", 1.0, _NEW, ddim_steps=3),
+    Row("new_ddim10", "new recipe (full), DDIM-10", "folds_new", 1.0, _NEW, ddim_steps=10),
+    Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
+        ddim_steps=5, final_tokens="sample"),
+    Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),
     Row("long_ddim", "new recipe, 4x steps (full), DDIM-5", "folds_long", 1.0, _LONG, ddim_steps=5),
     Row("long_ng_ddim", "new recipe, 4x steps, no guidance, DDIM-5", "folds_long", 0.0, _LONG, ddim_steps=5),
     Row("long_rep", f"new recipe, 4x steps (full), DDIM-5, 20 representatives of {REP_DRAW} (selection from M "
@@ -200,8 +214,7 @@ def baseline_extras(fc, w, spec: EvalSpec) -> dict:
 
 def run_cell(fc, row: Row, scene: str, steps: int, seed: int, args: argparse.Namespace) -> dict:
     t0 = time.time()
-    if hasattr(fc, "ddim_steps"):  # our Forecaster; rows sharing a fold share the loaded model
-        fc.ddim_steps = row.ddim_steps or None
+    row.configure(fc)
     spec = EvalSpec(future_steps=steps, num_samples=args.num_samples, seed=seed, guidance_scale=row.scale,
                     draw=row.draw, max_instants=args.max_instants)
     insts = scene_instants(fc, args.data_dir, scene, spec)

@@ -25,6 +25,7 @@ for ``--future-steps 24``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import shlex
@@ -35,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.config import FINAL_TOKENS
 from model.data.splits import SCENES
 from model.evaluate import EvalSpec, forecast_instants, scene_instants
 from model.loading import load_forecaster
@@ -44,6 +46,7 @@ from model.representatives import SELECTIONS, representatives
 
 RESULTS = Path(__file__).resolve().parent / "results"
 K = 20
+FINAL_TAG = {"threshold": "", "sample": "_fs"}  # in a pool's cache name: how its last step made the tokens
 
 
 def choose(method: str, traj: np.ndarray, feas: np.ndarray | None) -> np.ndarray:
@@ -62,7 +65,7 @@ def pools(fc, scene: str, bundle: str, args: argparse.Namespace, seed: int):
     cache = None
     if args.pool_cache:
         cache = Path(args.pool_cache) / (f"{scene}_{bundle}_p{args.pool}_i{args.max_instants}_t{args.future_steps}"
-                                         f"_d{args.ddim_steps}_s{seed}.npz")
+                                         f"_d{args.ddim_steps}{FINAL_TAG[args.final_tokens]}_s{seed}.npz")
         if cache.is_file():
             got = np.load(cache)
             return got["truth"], got["traj"], got["feas"] if "feas" in got else None
@@ -101,6 +104,8 @@ def main() -> int:
     parser.add_argument("--max-instants", type=int, default=100, help="evenly spaced test instants per scene")
     parser.add_argument("--future-steps", type=int, default=12)
     parser.add_argument("--ddim-steps", type=int, default=5, help="0: the checkpoint's sampler")
+    parser.add_argument("--final-tokens", choices=FINAL_TOKENS, default="threshold",
+                        help="the sampler's last step (InferenceConfig.final_tokens), for every fold")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out-dir", default=str(RESULTS))
@@ -119,6 +124,7 @@ def main() -> int:
     for scene in args.scenes:
         fc = load_forecaster(Path(args.folds) / scene)
         fc.ddim_steps = args.ddim_steps or None  # pools() draws only when its cache misses
+        fc.inference = dataclasses.replace(fc.inference, final_tokens=args.final_tokens)
         for seed in args.seeds:
             truth, traj, feas = pools(fc, scene, hashes[scene], args, seed)
             for m in args.draws:
@@ -152,8 +158,9 @@ def main() -> int:
              f"`{meta['command']}`  ",
              f"Commit {commit}, {meta['machine']}, {meta['date']}, {meta['seconds']} s. Fold bundles {hashes}. "
              f"8→{args.future_steps}, the service path, at most {args.max_instants} evenly spaced test instants per "
-             f"scene, a pool of {args.pool} i.i.d. samples per agent (DDIM-{args.ddim_steps}, the fold's default "
-             f"guidance), mean over base seeds {args.seeds}. Rows with M > 20 are selection from M samples.", "",
+             f"scene, a pool of {args.pool} i.i.d. samples per agent (DDIM-{args.ddim_steps}, last step "
+             f"{args.final_tokens}, the fold's default guidance), mean over base seeds {args.seeds}. Rows with M > 20 "
+             "are selection from M samples.", "",
              "| selection | M | " + " | ".join(args.scenes) + " | average | multimodality | sample feasibility |",
              "|---|---|" + "---|" * (len(args.scenes) + 3)]
     for r in rows:

@@ -16,6 +16,7 @@ from typing import Any
 from model.bundle import BuildStep, command_step
 from model.config import (
     CONTEXT_SOURCES,
+    FINAL_TOKENS,
     GUIDE_POINTS,
     PRECISIONS,
     SAMPLERS,
@@ -25,7 +26,8 @@ from model.config import (
 )
 
 CHOICES = {"sampler": SAMPLERS, "guide_point": GUIDE_POINTS, "soft_decode": SOFT_DECODES,
-           "context_source": CONTEXT_SOURCES, "precision": PRECISIONS, "selection": SELECTIONS}
+           "context_source": CONTEXT_SOURCES, "precision": PRECISIONS, "selection": SELECTIONS,
+           "final_tokens": FINAL_TOKENS}
 HELP = {
     "sampler": "ddpm: ancestral over all K steps (the paper); ddim: deterministic, --steps of them",
     "steps": "DDIM steps (1 .. K); 0 means DDPM. Given alone, it also picks the sampler",
@@ -42,6 +44,7 @@ HELP = {
     "compile": "torch.compile the denoiser",
     "default_draw": "samples drawn for a request without draw (0: its num_samples)",
     "selection": "how representatives are chosen when draw > num_samples",
+    "final_tokens": "last reverse step: threshold the expected bits, or sample each code from the denoiser",
 }
 
 

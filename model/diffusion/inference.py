@@ -128,6 +128,15 @@ class InferencePolicy:
             return self._network(cond, a_k, k)
         return self._network(_pad_rows(cond, rows), _pad_rows(a_k, rows), _pad_rows(k, rows))[:b]
 
+    def code_logits(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """As ``ActionPolicy.code_logits``: (B, tau, n_codes) fp32. Runs eager even when compiled (it is the one
+        last-step call of a forecast that samples its codes)."""
+        if self.cfg.prediction != "codes":
+            raise ValueError(f"code logits need prediction 'codes', this policy predicts {self.cfg.prediction!r}")
+        b = a_k.shape[0]
+        rows = b if self.dtype == torch.float32 else bucket_rows(b)
+        return self._raw_output(_pad_rows(cond, rows), _pad_rows(a_k, rows), _pad_rows(k, rows))[:b]
+
     def warm_up(self, max_tokens: int) -> None:
         """Compile (when compiled) every graph a request can need: tau = 1 and tau >= 2, any batch."""
         if not self.compiled:
@@ -137,13 +146,15 @@ class InferencePolicy:
                 self.denoise(torch.zeros(2, self.cfg.d_model), torch.zeros(2, tau, self.cfg.n_bits),
                              torch.zeros(2, dtype=torch.long))
 
-    def _denoiser_output(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    def _raw_output(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         # Eager fp32 keeps the module's own forward: its fused fp32 attention kernel measured faster than the
         # broadcast one (speed.md), and it is the exact fp32 network. Compiled or bf16: the hand-written one.
         if self._transformer and (self.compiled or self.dtype != torch.float32):
-            out = transformer_forward(self.denoiser, cond, a_k, k)
-        else:
-            out = self.denoiser(cond.to(self.dtype), a_k.to(self.dtype), k).float()
+            return transformer_forward(self.denoiser, cond, a_k, k)
+        return self.denoiser(cond.to(self.dtype), a_k.to(self.dtype), k).float()
+
+    def _denoiser_output(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        out = self._raw_output(cond, a_k, k)
         if self.cfg.prediction != "codes":
             return out
         return torch.softmax(out, -1) @ self.code_bits

@@ -66,6 +66,12 @@ class ActionPolicy(nn.Module):
             return out
         return torch.softmax(out, -1) @ self.code_bits
 
+    def code_logits(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """The per-token code logits (B, tau, n_codes) that ``denoise`` takes the expectation of ("codes" only)."""
+        if self.cfg.prediction != "codes":
+            raise ValueError(f"code logits need prediction 'codes', this policy predicts {self.cfg.prediction!r}")
+        return self.denoiser(cond, a_k, k)
+
     @property
     def output_kind(self) -> str:
         """How the sampler reads ``denoise``: "epsilon" or "sample" (clean bits)."""

@@ -46,23 +46,51 @@ class Denoising(Protocol):
         ...
 
 
+class CodeDenoising(Denoising, Protocol):
+    """A model whose clean estimate is the expectation of a distribution over codes (``prediction="codes"``):
+    the last reverse step can draw each token's code from that distribution (``SampleNoise.final``)."""
+
+    code_bits: torch.Tensor  # (n_codes, n_bits): each code's analog bits in {-1, 1}
+
+    def code_logits(self, cond: torch.Tensor, x_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        ...  # (B, tau, n_codes); denoise is softmax(code_logits) @ code_bits
+
+
 @dataclass(frozen=True)
 class SampleNoise:
     init: torch.Tensor  # (B, tau, n_bits): A_K
     steps: torch.Tensor  # (K, B, tau, n_bits): the noise of each reverse step
     guide: torch.Tensor  # (K, B, tau, n_bits): the noise of the provisional draw A'_k
+    final: torch.Tensor | None = None  # (B, tau) uniform in [0, 1): the last step draws each code (None: rounds)
 
     @staticmethod
-    def draw(generator: torch.Generator, rows: int, tau: int, n_bits: int, steps: int) -> SampleNoise:
+    def draw(generator: torch.Generator, rows: int, tau: int, n_bits: int, steps: int,
+             final: bool = False) -> SampleNoise:
+        """The noise of ``rows`` samples; ``final``: also the uniforms the last step draws codes with (drawn
+        after the rest, so the other tensors are the same either way)."""
         shape = (rows, tau, n_bits)
         init = torch.randn(shape, generator=generator)
-        return SampleNoise(init, torch.randn((steps, *shape), generator=generator),
-                           torch.randn((steps, *shape), generator=generator))
+        step_noise = torch.randn((steps, *shape), generator=generator)
+        guide = torch.randn((steps, *shape), generator=generator)
+        return SampleNoise(init, step_noise, guide, torch.rand((rows, tau), generator=generator) if final else None)
 
     @staticmethod
     def cat(parts: list[SampleNoise]) -> SampleNoise:
+        finals = [p.final for p in parts]
+        if any(f is None for f in finals) and not all(f is None for f in finals):
+            raise ValueError("cannot batch noise with and without final-step uniforms")
         return SampleNoise(torch.cat([p.init for p in parts]), torch.cat([p.steps for p in parts], 1),
-                           torch.cat([p.guide for p in parts], 1))
+                           torch.cat([p.guide for p in parts], 1), None if finals[0] is None else torch.cat(finals))
+
+
+def sample_codes(logits: torch.Tensor, uniform: torch.Tensor) -> torch.Tensor:
+    """Codes (B, tau) long drawn from softmax(logits (B, tau, n_codes)) by inverting its CDF at ``uniform`` (B, tau).
+
+    One uniform per token (not a Gumbel per code) keeps the noise of a large draw small.
+    """
+    cdf = torch.softmax(logits.float(), -1).cumsum(-1)
+    codes = (cdf < uniform.unsqueeze(-1)).sum(-1)  # the first code whose CDF reaches the uniform
+    return codes.clamp_max(logits.shape[-1] - 1)  # rounding can leave the CDF's top a hair below 1
 
 
 @dataclass(frozen=True)
@@ -101,6 +129,9 @@ def reverse_sample(model: Denoising, cond: torch.Tensor, noise: SampleNoise, sca
     scale: (B,) guidance scale per row; guided_rows: indices of the rows the hook sees (its batch).
     ddim_steps: None for DDPM ancestral sampling over all K steps, else deterministic DDIM over that many.
     plan: where and on which steps the guidance gradient is taken, and its gain.
+    With ``noise.final`` the model must be a ``CodeDenoising``: the last step (k = 0, which is never guided:
+    its variance is 0) returns the bits of codes drawn from the denoiser's distribution instead of its
+    expected bits, whose signs need not spell a likely code.
     """
     sched, pred, clip = model.schedule, model.output_kind, model.clip_sample
     k_seq = list(range(sched.steps - 1, -1, -1))
@@ -111,6 +142,8 @@ def reverse_sample(model: Denoising, cond: torch.Tensor, noise: SampleNoise, sca
     a = noise.init.clone()
     for i, k in enumerate(k_seq):
         k_b = torch.full((a.shape[0],), k, dtype=torch.long)
+        if noise.final is not None and i == len(k_seq) - 1:
+            return model.code_bits[sample_codes(model.code_logits(cond, a, k_b), noise.final)]
         out = model.denoise(cond, a, k_b)
         if ddim_steps is None:
             st = sched.step(out, k, a, pred, clip=clip)

@@ -248,8 +248,7 @@ def _examples_figure(report: Report, out: Path, example_model, figures: dict[str
         fc = loader(scene)
         if fc is None:
             continue
-        if hasattr(fc, "ddim_steps"):
-            fc.ddim_steps = row.ddim_steps or None
+        row.configure(fc)
         w, samples, _ = forecast_instants(fc, scene_instants(fc, a.data_dir, scene, spec)[:EXAMPLE_POOL], spec)
         idx = _pick_examples(w, steps)
         panels += [(scene, int(i), w.history[i], w.future[i, :steps], samples[i]) for i in idx]

@@ -36,6 +36,7 @@ def test_from_dict_round_trips_and_refuses_missing_and_unknown_keys():
     ({"compile": "yes"}, "compile must be true or false"),
     ({"default_draw": -2}, "default_draw must be an integer >= 0"),
     ({"selection": "best"}, "selection must be one of"),
+    ({"final_tokens": "argmax"}, "final_tokens must be one of"),
 ])
 def test_inference_config_checks_every_field(changes, message):
     with pytest.raises(ValueError, match=message):
