@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from model.diffusion.inference import InferencePolicy
+from model.diffusion.inference import InferencePolicy, native_bf16
 from model.forecaster import DEFAULT_CHECKPOINT, Forecaster, SceneRequest
 from model.reports.speed import render
 
@@ -65,6 +65,8 @@ def machine() -> str:
     cpu = info.get("Model name", "").strip() or platform.processor() or platform.machine()
     flags = info.get("Flags", "").split()
     amx = " with AMX" if "amx_tile" in flags else ""
+    if not native_bf16():  # bf16 variants then time torch's reference path, and bundles serve fp32
+        amx += f" (torch CPU capability {torch.backends.cpu.get_cpu_capability()}, no bf16 matrix kernels)"
     memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     return f"{cpu}{amx}, {len(os.sched_getaffinity(0))} cores, {memory:.0f} GiB, torch {torch.__version__}"
 

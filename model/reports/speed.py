@@ -60,7 +60,9 @@ def ratio_table(res: dict) -> list[str]:
 def targets(res: dict) -> list[str]:
     pk, s = peaks(res), res["default_sampler"]
     out = ["| variant | 64 x 20 guided >= 2000 agent-fc/s | 1 x 20 guided p50 <= 5 ms | guided/unguided <= 1.3 "
-           "(1, 8, 64) | >= 30% of bf16 peak at 64 |", "|---|---|---|---|---|"]
+           "(1, 8, 64) | >= 30% of the matmul peak at 64 (bf16; fp32 on a CPU where that is faster) |",
+           "|---|---|---|---|---|"]
+    limit = max(pk["bfloat16"], pk["float32"])  # without bf16 kernels (AVX2-only CPUs) fp32 is the machine's limit
 
     def mark(ok: bool) -> str:
         return "met" if ok else "missed"
@@ -77,8 +79,8 @@ def targets(res: dict) -> list[str]:
                  f"{one['p50_ms']:.2f} ms ({mark(one['p50_ms'] <= TARGETS['latency_1_ms'])})" if one else "—",
                  (", ".join(f"{x:.2f}" for x in ratios) + f" ({mark(max(ratios) <= TARGETS['guided_ratio'])})")
                  if ratios else "—",
-                 f"{100 * many['achieved_gflops'] / pk['bfloat16']:.1f}% "
-                 f"({mark(100 * many['achieved_gflops'] / pk['bfloat16'] >= TARGETS['bf16_peak_pct_64'])})"
+                 f"{100 * many['achieved_gflops'] / limit:.1f}% "
+                 f"({mark(100 * many['achieved_gflops'] / limit >= TARGETS['bf16_peak_pct_64'])})"
                  if many else "—"]
         out.append(f"| {v} | " + " | ".join(cells) + " |")
     return out
