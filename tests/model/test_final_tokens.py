@@ -12,6 +12,7 @@ from model.checkpoint import CheckpointError, read_manifest, rewrite_bundle
 from model.config import InferenceConfig, PolicyConfig
 from model.diffusion.sampler import SampleNoise, reverse_sample, sample_codes
 from model.forecaster import Forecaster, SceneRequest
+from tests.model.scenes import forecast_alone_and_batched, straight_walkers
 
 
 def test_sample_codes_inverts_the_cdf():
@@ -39,12 +40,6 @@ def test_final_uniforms_come_after_the_rest_of_the_noise():
         assert torch.equal(getattr(plain, name), getattr(with_final, name))
     with pytest.raises(ValueError, match="with and without"):
         SampleNoise.cat([plain, with_final])
-
-
-def _scene(seed, agents):
-    rng = np.random.default_rng(seed)
-    start, vel = rng.uniform(-3, 3, (agents, 1, 2)), rng.uniform(0.2, 0.5, (agents, 1, 2))
-    return list(start + vel * np.arange(8)[None, :, None])
 
 
 class _Recording:
@@ -88,12 +83,8 @@ def test_the_last_step_draws_codes_from_the_denoisers_distribution(tiny_forecast
 def test_a_sampling_bundle_forecasts_reproducibly_and_independently_of_the_batch(tiny_checkpoint):
     fc = Forecaster.load(tiny_checkpoint)
     fc.inference = dataclasses.replace(fc.inference, final_tokens="sample")
-    a = SceneRequest(_scene(0, 3), 6, 3, 0.0, 11)
-    b = SceneRequest(_scene(1, 5), 8, 3, 0.0, 12)
-    alone = fc.forecast([a])[0]
-    together = fc.forecast([b, a])[1]
-    np.testing.assert_array_equal(alone.tokens, together.tokens)
-    np.testing.assert_array_equal(alone.trajectories, together.trajectories)
+    a = SceneRequest(straight_walkers(0, 3), 6, 3, 0.0, 11)
+    alone = forecast_alone_and_batched(fc, a, SceneRequest(straight_walkers(1, 5), 8, 3, 0.0, 12))
     np.testing.assert_array_equal(fc.forecast([a])[0].tokens, alone.tokens)  # same seed, same forecast
     decoded = fc.decode([h for h in a.histories for _ in range(6)], list(alone.tokens.reshape(-1, 3)))
     np.testing.assert_allclose(np.stack(decoded), alone.trajectories.reshape(-1, 12, 2))

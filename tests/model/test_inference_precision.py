@@ -20,6 +20,7 @@ from model.diffusion.inference import (
     transformer_forward,
 )
 from model.forecaster import Forecaster, SceneRequest
+from tests.model.scenes import forecast_alone_and_batched, straight_walkers
 
 
 def _inputs(policy, rows, tau, seed=0):
@@ -67,22 +68,12 @@ def test_unknown_precision_is_refused(tiny_forecaster):
         InferencePolicy(tiny_forecaster.policy, "fp8")
 
 
-def _scene(seed, agents):
-    rng = np.random.default_rng(seed)
-    start, vel = rng.uniform(-3, 3, (agents, 1, 2)), rng.uniform(0.2, 0.5, (agents, 1, 2))
-    return list(start + vel * np.arange(8)[None, :, None])
-
-
 def test_bf16_forecast_does_not_depend_on_the_batch(tiny_checkpoint):
     fc = Forecaster.load(tiny_checkpoint)
     fc.net = InferencePolicy(fc.policy, "bf16")  # the bf16 network itself, whatever this CPU would choose
     assert fc.net.denoiser.inp.weight.dtype == torch.bfloat16
-    a = SceneRequest(_scene(0, 3), 6, 3, 0.0, 11)
-    b = SceneRequest(_scene(1, 40), 8, 3, 0.0, 12)
-    alone = fc.forecast([a])[0]
-    together = fc.forecast([b, a])[1]
-    np.testing.assert_array_equal(alone.tokens, together.tokens)
-    np.testing.assert_array_equal(alone.trajectories, together.trajectories)
+    forecast_alone_and_batched(fc, SceneRequest(straight_walkers(0, 3), 6, 3, 0.0, 11),
+                               SceneRequest(straight_walkers(1, 40), 8, 3, 0.0, 12))
 
 
 def test_bf16_runs_as_fp32_only_without_native_kernels():
@@ -97,7 +88,7 @@ def test_bf16_runs_as_fp32_only_without_native_kernels():
 def test_a_bf16_bundle_on_a_cpu_without_bf16_kernels_serves_the_fp32_network(tiny_checkpoint, monkeypatch,
                                                                             caplog):
     fp32 = Forecaster.load(tiny_checkpoint)
-    req = SceneRequest(_scene(2, 4), 6, 3, 0.0, 5)
+    req = SceneRequest(straight_walkers(2, 4), 6, 3, 0.0, 5)
     expected = fp32.forecast([req])[0]
     monkeypatch.setattr(inference, "native_bf16", lambda: False)  # the CPU probe, not the code under test
     fc = Forecaster.load(tiny_checkpoint)
