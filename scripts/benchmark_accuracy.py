@@ -76,6 +76,8 @@ _D64 = _retrained_policy("folds", "--d-model 64")
 # The new recipe's policy, retrained on the codec of its fold with history noise (TrainConfig.history_noise_m).
 NOISE_M = 0.05  # metres: the tracker jitter of scripts/check_unseen.py
 _NOISE = _retrained_policy("folds_new", f"{_NEW_RECIPE} --history-noise {NOISE_M}")
+# The new recipe's policy wider (capacity), retrained on the codec of its fold.
+_NEW_D192 = _retrained_policy("folds_new", f"{_NEW_RECIPE} --d-model 192")
 _BASELINE = ("{py} -m model.cli.main train-baseline --kind {kind} --codec-from {root}/folds/{scene} "
              "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads {threads} --quiet")
 
@@ -121,6 +123,7 @@ ROWS = (
     Row("new_ddim4", "new recipe (full), DDIM-4", "folds_new", 1.0, _NEW, ddim_steps=4),
     Row("new_ddim3", "new recipe (full), DDIM-3", "folds_new", 1.0, _NEW, ddim_steps=3),
     Row("new_ddim10", "new recipe (full), DDIM-10", "folds_new", 1.0, _NEW, ddim_steps=10),
+    Row("new_d192", "new recipe, d_model 192 (full), DDIM-5", "folds_new_d192", 1.0, _NEW_D192, ddim_steps=5),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),
     Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),

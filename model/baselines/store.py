@@ -71,6 +71,9 @@ def load_baseline(path: str | Path, kind: str) -> LoadedBaseline:
     if not isinstance(manifest.get("configs"), dict):
         raise CheckpointError(f"checkpoint {path}: the manifest has no configs")
     inference = config_of(manifest, "inference", InferenceConfig, path)
+    if inference.final_tokens != "threshold":  # no baseline samples codes from a denoiser's distribution
+        raise CheckpointError(f"checkpoint {path}: inference final_tokens {inference.final_tokens!r} is for our "
+                              f"policy only; a {kind} baseline takes 'threshold'")
     tensors = load_tensors(path, manifest, WEIGHTS)
     data_cfg = config_of(manifest, "data", DataConfig, path)
     reach_cfg = reach_tensors = None

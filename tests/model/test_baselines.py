@@ -13,7 +13,7 @@ from model.baselines.autoregressive import ARConfig
 from model.baselines.diffusion_bc import DiffusionBCConfig, agent_frames
 from model.baselines.forecasters import AutoregressiveForecaster, DiffusionBCForecaster
 from model.baselines.train import BaselineJob, BaselineTrainConfig, run_baseline_training
-from model.checkpoint import CheckpointError, identity_of
+from model.checkpoint import CheckpointError, identity_of, read_manifest, rewrite_bundle
 from model.codec.chunking import decode_from, start_frames
 from model.config import DataConfig
 from model.data.synthetic import synthetic_recordings
@@ -259,3 +259,11 @@ def test_a_model_that_cannot_guide_refuses_a_guidance_scale(ar):
         ar.forecast([SceneRequest(_histories(2, 0, 1.0), 2, 2, 0.5, 0)])
     out = ar.forecast([SceneRequest(_histories(2, 0, 1.0), 2, 2, 0.0, 0)])[0]
     assert out.feasibility.shape == (2, 2)
+
+
+def test_a_baseline_bundle_refuses_the_sampling_last_step(ar_path, tmp_path):
+    m = read_manifest(ar_path)
+    inference = dict(m["configs"]["inference"], final_tokens="sample")  # our policy's setting only
+    bad = rewrite_bundle(ar_path, dict(m, configs=dict(m["configs"], inference=inference)), tmp_path / "ar")
+    with pytest.raises(CheckpointError, match="final_tokens 'sample' is for our policy only"):
+        load_forecaster(bad)
