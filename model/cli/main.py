@@ -39,6 +39,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     pc = PolicyConfig()
     p.add_argument("--denoiser", choices=("transformer", "mlp"), default=pc.denoiser, help="denoiser network")
     p.add_argument("--d-model", type=int, default=pc.d_model, help="width of the history encoding and transformer")
+    p.add_argument("--n-layers", type=int, default=pc.n_layers, help="transformer denoiser blocks")
     p.add_argument("--prediction", choices=("codes", "sample", "epsilon"), default=pc.prediction,
                    help="denoiser output: codes (code logits; measured best), sample (clean bits) or epsilon")
     p.add_argument("--plain-vq", action="store_true", help="plain VQ-VAE without the top (context) level")
@@ -92,7 +93,8 @@ def train_job(args: argparse.Namespace):
         out=Path(args.out), data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
         data=dataclasses.replace(DataConfig(), future_steps=args.future_steps),
         codec=CodecConfig(hierarchical=not args.plain_vq),
-        policy=PolicyConfig(denoiser=args.denoiser, d_model=args.d_model, prediction=args.prediction),
+        policy=PolicyConfig(denoiser=args.denoiser, d_model=args.d_model, n_layers=args.n_layers,
+                            prediction=args.prediction),
         train=TrainConfig(seed=args.seed, batch_size=args.batch_size, codec_epochs=args.codec_epochs,
                           policy_epochs=args.policy_epochs, max_batches_per_epoch=args.max_batches,
                           encode_beam=args.beam, val_stride=args.val_stride,

@@ -2,8 +2,8 @@
 
 import pytest
 
-from model.cli.main import build_parser
-from model.config import DataConfig, InferenceConfig, TrainConfig, from_dict, to_dict
+from model.cli.main import build_parser, train_job
+from model.config import DataConfig, InferenceConfig, PolicyConfig, TrainConfig, from_dict, to_dict
 
 
 def test_from_dict_round_trips_and_refuses_missing_and_unknown_keys():
@@ -52,6 +52,17 @@ def test_inference_config_reports_every_problem_at_once():
 def test_inference_config_names_the_sampler_as_the_sampler_takes_it():
     assert InferenceConfig().ddim_steps is None
     assert InferenceConfig(sampler="ddim", steps=5).ddim_steps == 5
+
+
+def test_train_sets_the_denoiser_depth():
+    def job(*extra):
+        argv = ["train", "--out", "x", *extra]
+        args = build_parser().parse_args(argv)
+        args.argv = argv  # what the CLI's main records for the build list
+        return train_job(args)
+
+    assert job().policy.n_layers == PolicyConfig().n_layers
+    assert (job("--n-layers", "3", "--d-model", "96").policy.n_layers, job("--d-model", "96").policy.d_model) == (3, 96)
 
 
 def test_train_and_brs_help_show_the_defaults_of_the_configs(capsys):
