@@ -12,6 +12,7 @@ fp32; only the matrix products (and the GELU between the two FFN products) run a
 from __future__ import annotations
 
 import copy
+import functools
 import math
 
 import torch
@@ -48,6 +49,7 @@ def _pad_rows(x: torch.Tensor, rows: int) -> torch.Tensor:
     return torch.cat([x, x.new_zeros((rows - x.shape[0], *x.shape[1:]))])
 
 
+@functools.cache  # a property of the CPU: asked once, not on every forecast
 def native_bf16() -> bool:
     """True where this CPU has oneDNN's bf16 matrix kernels (AVX-512 with bf16 or AMX; oneDNN's own test).
 
@@ -120,22 +122,24 @@ class InferencePolicy:
 
     def denoise(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """As ``ActionPolicy.denoise`` without a padding mask: cond (B, d), a_k (B, tau, n_bits), k (B,)."""
-        b = a_k.shape[0]
-        if self.compiled and b == 1:  # batch 1 would need a graph of its own: pad to 2
+        if self.compiled and a_k.shape[0] == 1:  # batch 1 would need a graph of its own: pad to 2
             return self._network(cond.expand(2, -1), a_k.expand(2, -1, -1), k.expand(2))[:1]
-        rows = b if self.dtype == torch.float32 else bucket_rows(b)  # rows are independent: padding is inert
-        if rows == b:
-            return self._network(cond, a_k, k)
-        return self._network(_pad_rows(cond, rows), _pad_rows(a_k, rows), _pad_rows(k, rows))[:b]
+        return self._bucketed(self._network, cond, a_k, k)
 
     def code_logits(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """As ``ActionPolicy.code_logits``: (B, tau, n_codes) fp32. Runs eager even when compiled (it is the one
         last-step call of a forecast that samples its codes)."""
         if self.cfg.prediction != "codes":
             raise ValueError(f"code logits need prediction 'codes', this policy predicts {self.cfg.prediction!r}")
+        return self._bucketed(self._raw_output, cond, a_k, k)
+
+    def _bucketed(self, forward, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """``forward(cond, a_k, k)`` with the rows padded to their bucket on the reduced-precision path."""
         b = a_k.shape[0]
-        rows = b if self.dtype == torch.float32 else bucket_rows(b)
-        return self._raw_output(_pad_rows(cond, rows), _pad_rows(a_k, rows), _pad_rows(k, rows))[:b]
+        rows = b if self.dtype == torch.float32 else bucket_rows(b)  # rows are independent: padding is inert
+        if rows == b:
+            return forward(cond, a_k, k)
+        return forward(_pad_rows(cond, rows), _pad_rows(a_k, rows), _pad_rows(k, rows))[:b]
 
     def warm_up(self, max_tokens: int) -> None:
         """Compile (when compiled) every graph a request can need: tau = 1 and tau >= 2, any batch."""
