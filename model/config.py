@@ -128,6 +128,7 @@ class TrainConfig:
     # Recipe options (scripts/results/accuracy.md measures them); the defaults are the old recipe.
     augment_copies: int = 0  # extra copies of every training recording, each rotated by a random angle
     augment_reflect: float = 0.5  # share of those copies that are also mirrored (y -> -y)
+    augment_scale: float = 1.0  # those copies' positions (so speeds) scaled log-uniformly in [1/s, s] (1: off)
     history_noise_m: float = 0.0  # std (m) of i.i.d. noise on the observed points the policy sees, fresh each epoch
     train_context: str = "recording"  # policy context: "recording" (every track) or "request" (as the service)
     select_by: str = "val_loss"  # policy epoch kept: "val_loss" or "val_min_ade" (minADE@K on val windows)

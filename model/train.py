@@ -61,7 +61,8 @@ def job_recordings(job: TrainJob) -> tuple[list[Recording], list[Recording], dic
                 split_files(job.data_dir, job.scene, "train")], "val_files": [p.name for p in
                 split_files(job.data_dir, job.scene, "val")]}
     if tc.augment_copies:
-        train = augment_recordings(train, tc.augment_copies, tc.augment_reflect, np.random.default_rng(tc.seed))
+        train = augment_recordings(train, tc.augment_copies, tc.augment_reflect, np.random.default_rng(tc.seed),
+                                   tc.augment_scale)
     return train, val, prov
 
 

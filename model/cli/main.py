@@ -61,6 +61,8 @@ def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
                    help="extra copies of every training recording, randomly rotated (and mirrored)")
     g.add_argument("--augment-reflect", type=float, default=tc.augment_reflect,
                    help="share of the copies that are mirrored")
+    g.add_argument("--augment-scale", type=float, default=tc.augment_scale, metavar="S",
+                   help="scale the copies' positions, hence speeds, by a factor log-uniform in [1/S, S] (1: off)")
     g.add_argument("--history-noise", dest="history_noise_m", type=float, default=tc.history_noise_m,
                    metavar="METRES", help="std of Gaussian noise on every observed history point the policy sees "
                    "(its own and its neighbours', drawn afresh each epoch; the futures stay true; 0: off)")
@@ -77,8 +79,8 @@ def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
                    help="linear warm-up epochs of the policy learning rate")
 
 
-RECIPE_FIELDS = ("augment_copies", "augment_reflect", "history_noise_m", "train_context", "select_by", "patience",
-                 "ema_decay", "lr_schedule", "lr_warmup_epochs")
+RECIPE_FIELDS = ("augment_copies", "augment_reflect", "augment_scale", "history_noise_m", "train_context", "select_by",
+                 "patience", "ema_decay", "lr_schedule", "lr_warmup_epochs")
 
 
 def train_job(args: argparse.Namespace):

@@ -66,6 +66,46 @@ def test_augmented_copies_are_seeded_and_features_see_through_rotations():
     np.testing.assert_allclose(mir[moving][..., 1], -base[moving][..., 1], atol=1e-6)
 
 
+def test_scaled_copies_walk_faster_in_the_same_scene():
+    rec = synthetic_recordings(3, n_recordings=1)[0]
+    a, b = _dense(rec), _dense(transform_recording(rec, 0.7, True, scale=1.8))
+    dist = lambda p: np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)  # noqa: E731
+    np.testing.assert_allclose(dist(b), 1.8 * dist(a), atol=1e-9)  # every distance, every step
+    speed = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=-1)  # noqa: E731
+    np.testing.assert_allclose(speed(b), 1.8 * speed(a), atol=1e-9)  # same sampling rate: 1.8x the speed
+    with pytest.raises(ValueError, match="scale"):
+        transform_recording(rec, 0.0, False, scale=0.0)
+
+
+def test_augment_scale_draws_factors_within_its_range_and_one_changes_nothing():
+    recs = synthetic_recordings(4, n_recordings=2)
+    plain = augment_recordings(recs, 3, 0.5, np.random.default_rng(0))
+    same = augment_recordings(recs, 3, 0.5, np.random.default_rng(0), max_scale=1.0)
+    for p, q in zip(plain, same):  # scale 1 keeps the rotation-only recipe's data, draw for draw
+        np.testing.assert_array_equal(p.tracks[0].positions, q.tracks[0].positions)
+    scaled = augment_recordings(recs, 40, 0.5, np.random.default_rng(0), max_scale=2.0)
+    spread = lambda r: np.linalg.norm(np.diff(r.tracks[0].positions, axis=0), axis=1).sum()  # noqa: E731
+    base = {r.name: spread(r) for r in recs}
+    factors = np.array([spread(r) / base[r.name.split("@")[0]] for r in scaled[len(recs):]])
+    assert factors.min() >= 0.5 - 1e-9 and factors.max() <= 2.0 + 1e-9
+    assert (factors < 0.8).any() and (factors > 1.25).any()  # both ends of the range are drawn
+    with pytest.raises(ValueError, match="augment_scale"):
+        augment_recordings(recs, 1, 0.5, np.random.default_rng(0), max_scale=0.5)
+
+
+def test_train_command_records_augment_scale_and_refuses_a_bad_one(tmp_path, capsys):
+    from model.cli.main import build_parser, main, train_job
+
+    argv = ["train", "--out", str(tmp_path / "b"), "--augment-scale", "1.5"]
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    assert train_job(args).train.augment_scale == 1.5
+    assert main(["train", "--out", str(tmp_path / "b"), "--augment-copies", "1", "--augment-scale", "0.5",
+                 "--quiet"]) == 2
+    assert "augment_scale must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "b").exists()
+
+
 def test_request_windows_carry_the_service_context():
     recs = synthetic_recordings(5, n_recordings=2)
     windows = make_windows(recs, DC)
