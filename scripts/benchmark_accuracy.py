@@ -58,6 +58,8 @@ _NEW = f"{_OURS} {_NEW_RECIPE}"
 _LONG = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.sh {data} {out} --codec-epochs 40 "
          f"--max-batches 600 --policy-epochs 16 --patience 5 --lr-warmup-epochs 1 --beam 1 --threads {{threads}} "
          f"{_NEW_RECIPE}")
+# The new recipe with its augmented copies also rescaled in speed (TrainConfig.augment_scale), codec and policy.
+_NEW_SCALE = f"{_NEW} --augment-scale {{scale}}"
 REP_DRAW = 200  # M of the representatives' rows: 20 representatives of 200 drawn samples
 
 
@@ -124,6 +126,10 @@ ROWS = (
     Row("new_ddim3", "new recipe (full), DDIM-3", "folds_new", 1.0, _NEW, ddim_steps=3),
     Row("new_ddim10", "new recipe (full), DDIM-10", "folds_new", 1.0, _NEW, ddim_steps=10),
     Row("new_d192", "new recipe, d_model 192 (full), DDIM-5", "folds_new_d192", 1.0, _NEW_D192, ddim_steps=5),
+    Row("new_scale15", "new recipe + speed scaling x[1/1.5, 1.5] (full), DDIM-5", "folds_scale15", 1.0,
+        _NEW_SCALE.replace("{scale}", "1.5"), ddim_steps=5),
+    Row("new_scale20", "new recipe + speed scaling x[1/2, 2] (full), DDIM-5", "folds_scale20", 1.0,
+        _NEW_SCALE.replace("{scale}", "2.0"), ddim_steps=5),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),
     Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),

@@ -21,7 +21,7 @@ from torch import nn
 
 from model.config import PRECISIONS
 from model.diffusion.denoiser import MLPDenoiser, TransformerDenoiser
-from model.diffusion.policy import ActionPolicy
+from model.diffusion.policy import ActionPolicy, require_code_logits
 
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16}  # one per model.config.PRECISIONS
 EXACT_ROWS = 8  # batches up to this size run unpadded; above it, rounded up to a quarter-octave bucket
@@ -129,8 +129,7 @@ class InferencePolicy:
     def code_logits(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """As ``ActionPolicy.code_logits``: (B, tau, n_codes) fp32. Runs eager even when compiled (it is the one
         last-step call of a forecast that samples its codes)."""
-        if self.cfg.prediction != "codes":
-            raise ValueError(f"code logits need prediction 'codes', this policy predicts {self.cfg.prediction!r}")
+        require_code_logits(self.cfg)
         return self._bucketed(self._raw_output, cond, a_k, k)
 
     def _bucketed(self, forward, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:

@@ -29,6 +29,12 @@ def _rename_keys(state: dict, prefix: str, pairs) -> None:
                 break
 
 
+def require_code_logits(cfg: PolicyConfig) -> None:
+    """ValueError unless a policy of ``cfg`` outputs code logits (prediction "codes"); both policies ask it."""
+    if cfg.prediction != "codes":
+        raise ValueError(f"code logits need prediction 'codes', this policy predicts {cfg.prediction!r}")
+
+
 class ActionPolicy(nn.Module):
     """p(A | S) as a conditional DDPM over analog bits."""
 
@@ -68,8 +74,7 @@ class ActionPolicy(nn.Module):
 
     def code_logits(self, cond: torch.Tensor, a_k: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """The per-token code logits (B, tau, n_codes) that ``denoise`` takes the expectation of ("codes" only)."""
-        if self.cfg.prediction != "codes":
-            raise ValueError(f"code logits need prediction 'codes', this policy predicts {self.cfg.prediction!r}")
+        require_code_logits(self.cfg)
         return self.denoiser(cond, a_k, k)
 
     @property

@@ -107,3 +107,14 @@ def test_sampling_needs_a_policy_that_predicts_codes():
     with pytest.raises(CheckpointError, match="predicts codes"):
         check_inference(inference, PolicyConfig(prediction="epsilon"), "x")
 
+
+
+def test_code_logits_are_refused_by_a_policy_that_predicts_no_codes():
+    from model.diffusion.inference import InferencePolicy
+    from model.diffusion.policy import ActionPolicy
+
+    policy = ActionPolicy(dataclasses.replace(PolicyConfig(), prediction="sample", d_model=32, hidden=32))
+    cond, a_k, k = torch.zeros(2, 32), torch.zeros(2, 3, policy.cfg.n_bits), torch.zeros(2, dtype=torch.long)
+    for net in (policy, InferencePolicy(policy)):
+        with pytest.raises(ValueError, match="prediction 'codes'"):
+            net.code_logits(cond, a_k, k)
