@@ -151,7 +151,7 @@ PRECISIONS = ("fp32", "bf16")  # the network's arithmetic at serving time (model
 FINAL_TOKENS = ("threshold", "sample")
 # Inference keys added to format 2 after bundles were written with it, and the value that is what those
 # bundles did (frozen here, not today's default): a manifest without such a key reads as that value.
-INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold"}
+INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0}
 # How representatives are chosen when a request draws more than it returns (model.representatives); "none",
 # the value of bundles written before there was a choice, means the first method, k-medoids.
 SELECTIONS = ("none", *REPRESENTATIVE_SELECTIONS)
@@ -184,6 +184,9 @@ class InferenceConfig:
     default_draw: int = 0  # samples drawn for a request without `draw` (0: its num_samples)
     selection: str = "none"  # how representatives of the draw are chosen (SELECTIONS; "none": k-medoids)
     final_tokens: str = "threshold"  # last step: round the expected bits, or "sample" each code (FINAL_TOKENS)
+    # Std of the start noise A_K (1: the model's prior N(0, I)): a sampler temperature. Chosen on the val split
+    # (scripts/select_noise_scale.py), never on a test scene.
+    noise_scale: float = 1.0
 
     def __post_init__(self):
         problems = list(_inference_problems(self))
@@ -227,7 +230,7 @@ def _inference_problems(c: InferenceConfig):
         checks.append(f"default_guidance_scale must be a finite number >= 0, got {c.default_guidance_scale!r}")
     if not _is_int(c.guide_last_steps) or c.guide_last_steps < 0:
         checks.append(f"guide_last_steps must be an integer >= 0 (0: every step), got {c.guide_last_steps!r}")
-    for name in ("guide_gain", "bit_temperature"):
+    for name in ("guide_gain", "bit_temperature", "noise_scale"):
         value = getattr(c, name)
         if not _is_number(value) or not value > 0:
             checks.append(f"{name} must be a finite number > 0, got {value!r}")

@@ -43,11 +43,12 @@ class EvalSpec:
     draw: int = 0  # samples drawn per agent before choosing num_samples representatives; 0: num_samples
     max_instants: int = 0  # instants path: 0 all; else that many evenly spaced instants per scene
     batch_agents: int = 256  # instants path: agents per Forecaster call (the service's max_batch_agents)
+    split: str = "test"  # the scene's split scored: "test" (benchmarks), or "val" (choosing settings)
 
 
 def test_windows(fc: Forecaster, data_dir: str, scene: str, spec: EvalSpec) -> Windows:
     cfg = dataclasses.replace(fc.data_cfg, future_steps=spec.future_steps, min_future_steps=spec.future_steps)
-    w = make_windows(load_split(data_dir, scene, "test"), cfg)
+    w = make_windows(load_split(data_dir, scene, spec.split), cfg)
     if spec.max_windows and len(w) > spec.max_windows:
         w = w.select(np.linspace(0, len(w) - 1, spec.max_windows).round().astype(int))
     return w
@@ -80,9 +81,9 @@ def _concat(parts: list[np.ndarray | None]) -> np.ndarray | None:
 
 
 def scene_instants(fc: Forecaster, data_dir: str, scene: str, spec: EvalSpec) -> list[Instant]:
-    """The scene's test instants (``spec.max_instants`` evenly spaced ones when > 0)."""
+    """The instants of the scene's ``spec.split`` (``spec.max_instants`` evenly spaced ones when > 0)."""
     dc = fc.data_cfg
-    return instants(load_split(data_dir, scene, "test"), dc.obs_steps, dc.min_history, spec.future_steps,
+    return instants(load_split(data_dir, scene, spec.split), dc.obs_steps, dc.min_history, spec.future_steps,
                     spec.max_instants)
 
 

@@ -245,7 +245,8 @@ class Forecaster:
             hook = self.reach.guidance_hook(self, rows.select(guided), tuple(f[g] for f in frame),
                                             self.closed_form_guidance)
         plan = GuidancePlan.of(self.inference)
-        bits = reverse_sample(net, cond, SampleNoise.cat(noises), scale, hook, guided, self.ddim_steps, plan)
+        noise = SampleNoise.cat(noises).with_start_scale(self.inference.noise_scale)
+        bits = reverse_sample(net, cond, noise, scale, hook, guided, self.ddim_steps, plan)
         tokens = bit2int(bits).numpy()
         traj = decode_from(frame, tokens, self.table, self.geo)
         feas = self.reach.feasibility(rows, traj) if rows is not None else None

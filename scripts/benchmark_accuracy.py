@@ -95,12 +95,14 @@ class Row:
     ddim_steps: int = 0  # our sampler: 0 for DDPM over all K steps (the paper), else DDIM with this many
     draw: int = 0  # samples drawn per agent, of which num_samples representatives are scored (0: i.i.d.)
     final_tokens: str = "threshold"  # our sampler's last step (InferenceConfig.final_tokens)
+    noise_scale: float = 1.0  # our sampler's start-noise std (InferenceConfig.noise_scale), chosen on val
 
     def configure(self, fc) -> None:
         """Set this row's sampler on a loaded model (rows sharing a fold share it); baselines have none."""
         if hasattr(fc, "ddim_steps"):  # our Forecaster
             fc.ddim_steps = self.ddim_steps or None
-            fc.inference = dataclasses.replace(fc.inference, final_tokens=self.final_tokens)
+            fc.inference = dataclasses.replace(fc.inference, final_tokens=self.final_tokens,
+                                               noise_scale=self.noise_scale)
 
 
 ROWS = (

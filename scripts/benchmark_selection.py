@@ -49,6 +49,11 @@ K = 20
 FINAL_TAG = {"threshold": "", "sample": "_fs"}  # in a pool's cache name: how its last step made the tokens
 
 
+def _scale_tag(noise_scale: float) -> str:
+    """A pool's cache-name part for its start-noise scale ("" at 1, so older pools stay valid)."""
+    return "" if noise_scale == 1.0 else f"_ns{noise_scale:g}"
+
+
 def choose(method: str, traj: np.ndarray, feas: np.ndarray | None) -> np.ndarray:
     """Indices (K,) of the K samples ``method`` keeps out of one agent's M (M, T, 2)."""
     return np.arange(K) if method == "i.i.d." else representatives(traj, K, method, feas)[0]
@@ -65,7 +70,7 @@ def pools(fc, scene: str, bundle: str, args: argparse.Namespace, seed: int):
     cache = None
     if args.pool_cache:
         cache = Path(args.pool_cache) / (f"{scene}_{bundle}_p{args.pool}_i{args.max_instants}_t{args.future_steps}"
-                                         f"_d{args.ddim_steps}{FINAL_TAG[args.final_tokens]}_s{seed}.npz")
+                                         f"_d{args.ddim_steps}{FINAL_TAG[args.final_tokens]}{_scale_tag(args.noise_scale)}_s{seed}.npz")
         if cache.is_file():
             got = np.load(cache)
             return got["truth"], got["traj"], got["feas"] if "feas" in got else None
@@ -107,6 +112,8 @@ def main() -> int:
     parser.add_argument("--final-tokens", choices=FINAL_TOKENS, default="threshold",
                         help="the sampler's last step (InferenceConfig.final_tokens), for every fold")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--noise-scale", type=float, default=1.0,
+                        help="the sampler's start-noise std (InferenceConfig.noise_scale), for every fold")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out-dir", default=str(RESULTS))
     parser.add_argument("--methods", nargs="+", choices=METHODS[1:], default=list(METHODS[1:]),
@@ -124,7 +131,7 @@ def main() -> int:
     for scene in args.scenes:
         fc = load_forecaster(Path(args.folds) / scene)
         fc.ddim_steps = args.ddim_steps or None  # pools() draws only when its cache misses
-        fc.inference = dataclasses.replace(fc.inference, final_tokens=args.final_tokens)
+        fc.inference = dataclasses.replace(fc.inference, final_tokens=args.final_tokens, noise_scale=args.noise_scale)
         for seed in args.seeds:
             truth, traj, feas = pools(fc, scene, hashes[scene], args, seed)
             for m in args.draws:

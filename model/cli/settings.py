@@ -45,6 +45,7 @@ HELP = {
     "default_draw": "samples drawn for a request without draw (0: its num_samples)",
     "selection": "how representatives are chosen when draw > num_samples",
     "final_tokens": "last reverse step: threshold the expected bits, or sample each code from the denoiser",
+    "noise_scale": "std of the sampler's start noise A_K (1: the model's prior N(0, I))",
 }
 
 

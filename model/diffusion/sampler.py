@@ -18,7 +18,7 @@ only the last few. The gain makes scale 1 each model's tuned strength, so a scal
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import torch
@@ -73,6 +73,10 @@ class SampleNoise:
         step_noise = torch.randn((steps, *shape), generator=generator)
         guide = torch.randn((steps, *shape), generator=generator)
         return SampleNoise(init, step_noise, guide, torch.rand((rows, tau), generator=generator) if final else None)
+
+    def with_start_scale(self, scale: float) -> SampleNoise:
+        """The same noise with the start A_K multiplied by ``scale`` (the sampler's temperature; 1: unchanged)."""
+        return self if scale == 1.0 else replace(self, init=self.init * scale)
 
     @staticmethod
     def cat(parts: list[SampleNoise]) -> SampleNoise:
