@@ -19,3 +19,21 @@ def forecast_alone_and_batched(fc: Forecaster, req: SceneRequest, other: SceneRe
     np.testing.assert_array_equal(alone.tokens, together.tokens)
     np.testing.assert_array_equal(alone.trajectories, together.trajectories)
     return alone
+
+
+class RecordingNetwork:
+    """The real sampling network, keeping every (A_k, k) the reverse loop hands it, in call order."""
+
+    def __init__(self, net):
+        self.net, self.inputs = net, []
+
+    def __getattr__(self, name):
+        return getattr(self.net, name)
+
+    def denoise(self, cond, a, k):
+        self.inputs.append((a.clone(), int(k[0])))
+        return self.net.denoise(cond, a, k)
+
+    def code_logits(self, cond, a, k):
+        self.inputs.append((a.clone(), int(k[0])))
+        return self.net.code_logits(cond, a, k)

@@ -12,7 +12,7 @@ from model.checkpoint import CheckpointError, read_manifest, rewrite_bundle
 from model.config import InferenceConfig, PolicyConfig
 from model.diffusion.sampler import SampleNoise, reverse_sample, sample_codes
 from model.forecaster import Forecaster, SceneRequest
-from tests.model.scenes import forecast_alone_and_batched, straight_walkers
+from tests.model.scenes import RecordingNetwork, forecast_alone_and_batched, straight_walkers
 
 
 def test_sample_codes_inverts_the_cdf():
@@ -42,24 +42,6 @@ def test_final_uniforms_come_after_the_rest_of_the_noise():
         SampleNoise.cat([plain, with_final])
 
 
-class _Recording:
-    """The real network, keeping every input the reverse loop hands it."""
-
-    def __init__(self, net):
-        self.net, self.inputs = net, []
-
-    def __getattr__(self, name):
-        return getattr(self.net, name)
-
-    def denoise(self, cond, a, k):
-        self.inputs.append((a.clone(), int(k[0])))
-        return self.net.denoise(cond, a, k)
-
-    def code_logits(self, cond, a, k):
-        self.inputs.append((a.clone(), int(k[0])))
-        return self.net.code_logits(cond, a, k)
-
-
 def test_the_last_step_draws_codes_from_the_denoisers_distribution(tiny_forecaster):
     net = tiny_forecaster.network()
     cfg = net.cfg
@@ -67,7 +49,7 @@ def test_the_last_step_draws_codes_from_the_denoisers_distribution(tiny_forecast
     rows, tau = 4, 3
     cond = torch.randn(rows, cfg.d_model, generator=g)
     noise = SampleNoise.draw(g, rows, tau, cfg.n_bits, cfg.diffusion_steps, final=True)
-    sampled, rounded = _Recording(net), _Recording(net)
+    sampled, rounded = RecordingNetwork(net), RecordingNetwork(net)
     with torch.inference_mode():
         bits = reverse_sample(sampled, cond, noise, ddim_steps=5)
         mean_bits = reverse_sample(rounded, cond, dataclasses.replace(noise, final=None), ddim_steps=5)

@@ -12,21 +12,7 @@ from model.cli.main import main
 from model.config import InferenceConfig
 from model.diffusion.sampler import SampleNoise
 from model.forecaster import Forecaster, SceneRequest
-from tests.model.scenes import forecast_alone_and_batched, straight_walkers
-
-
-class _Inputs:
-    """The real network, keeping every A_k the reverse loop hands it."""
-
-    def __init__(self, net):
-        self.net, self.inputs = net, []
-
-    def __getattr__(self, name):
-        return getattr(self.net, name)
-
-    def denoise(self, cond, a, k):
-        self.inputs.append(a.clone())
-        return self.net.denoise(cond, a, k)
+from tests.model.scenes import RecordingNetwork, forecast_alone_and_batched, straight_walkers
 
 
 def test_start_scale_multiplies_the_start_noise_only():
@@ -40,14 +26,14 @@ def test_start_scale_multiplies_the_start_noise_only():
 
 def test_the_forecaster_starts_the_reverse_loop_from_the_scaled_noise(tiny_checkpoint):
     fc = Forecaster.load(tiny_checkpoint)
-    fc.net = _Inputs(fc.network())
+    fc.net = RecordingNetwork(fc.network())
     req = SceneRequest(straight_walkers(0, 3), 6, 3, 0.0, 7)
     fc.forecast([req])
-    start_1 = fc.net.inputs[0]
+    start_1 = fc.net.inputs[0][0]
     fc.net.inputs.clear()
     fc.inference = dataclasses.replace(fc.inference, noise_scale=1.4)
     fc.forecast([req])
-    torch.testing.assert_close(fc.net.inputs[0], 1.4 * start_1)  # same seed, same draw, scaled
+    torch.testing.assert_close(fc.net.inputs[0][0], 1.4 * start_1)  # same seed, same draw, scaled
 
 
 def test_a_scaled_bundle_forecasts_reproducibly_and_independently_of_the_batch(tiny_checkpoint):
