@@ -34,13 +34,16 @@ def _as_json(value):
 
 def test_readme_build_commands_reproduce_the_shipped_manifest():
     commands = _build_commands()
-    assert [c[0] for c in commands] == ["train", "brs"]
+    assert [c[0] for c in commands][:2] == ["train", "brs"]
+    assert all(c[0] == "set-inference" for c in commands[2:])  # settings chosen after training (on val)
     parser = build_parser()
-    train_args, brs_args = (parser.parse_args(c) for c in commands)
+    train_args, brs_args, *settings = (parser.parse_args(c) for c in commands)
     train_args.argv = commands[0]
     job = train_job(train_args)
     dc, cc, pc = job_configs(job)
     inference = dataclasses.replace(InferenceConfig(**job.inference_changes), **inference_changes(brs_args))
+    for step in settings:
+        inference = dataclasses.replace(inference, **inference_changes(step))
     reach = dataclasses.replace(ReachConfig(), v_max=tuple(sorted(brs_args.v_max)))
     shipped = json.loads((DEFAULT_CHECKPOINT / "manifest.json").read_text())
     configs = {"data": dc, "codec": cc, "policy": pc, "reach": reach, "inference": inference}
