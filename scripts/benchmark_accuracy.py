@@ -80,6 +80,9 @@ NOISE_M = 0.05  # metres: the tracker jitter of scripts/check_unseen.py
 _NOISE = _retrained_policy("folds_new", f"{_NEW_RECIPE} --history-noise {NOISE_M}")
 # The new recipe's policy wider (capacity), retrained on the codec of its fold.
 _NEW_D192 = _retrained_policy("folds_new", f"{_NEW_RECIPE} --d-model 192")
+# Deeper (capacity) and more strongly regularised (AdamW's decay, 500x the default) policies on the same codecs.
+_NEW_L4 = _retrained_policy("folds_new", f"{_NEW_RECIPE} --n-layers 4")
+_NEW_WD = _retrained_policy("folds_new", f"{_NEW_RECIPE} --weight-decay 0.05")
 _BASELINE = ("{py} -m model.cli.main train-baseline --kind {kind} --codec-from {root}/folds/{scene} "
              "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads {threads} --quiet")
 
@@ -128,6 +131,8 @@ ROWS = (
     Row("new_ddim3", "new recipe (full), DDIM-3", "folds_new", 1.0, _NEW, ddim_steps=3),
     Row("new_ddim10", "new recipe (full), DDIM-10", "folds_new", 1.0, _NEW, ddim_steps=10),
     Row("new_d192", "new recipe, d_model 192 (full), DDIM-5", "folds_new_d192", 1.0, _NEW_D192, ddim_steps=5),
+    Row("new_l4", "new recipe, 4 transformer blocks (full), DDIM-5", "folds_new_l4", 1.0, _NEW_L4, ddim_steps=5),
+    Row("new_wd05", "new recipe, weight decay 0.05 (full), DDIM-5", "folds_new_wd05", 1.0, _NEW_WD, ddim_steps=5),
     Row("new_scale15", "new recipe + speed scaling x[1/1.5, 1.5] (full), DDIM-5", "folds_scale15", 1.0,
         _NEW_SCALE.replace("{scale}", "1.5"), ddim_steps=5),
     Row("new_scale20", "new recipe + speed scaling x[1/2, 2] (full), DDIM-5", "folds_scale20", 1.0,

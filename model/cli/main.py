@@ -77,10 +77,25 @@ def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
                    help="policy learning rate after the warm-up")
     g.add_argument("--lr-warmup-epochs", type=int, default=tc.lr_warmup_epochs,
                    help="linear warm-up epochs of the policy learning rate")
+    g.add_argument("--weight-decay", type=_non_negative_float, default=tc.weight_decay,
+                   help="AdamW's decoupled weight decay, codec and policy (a regulariser for folds that over-fit)")
 
 
 RECIPE_FIELDS = ("augment_copies", "augment_reflect", "augment_scale", "history_noise_m", "train_context", "select_by",
-                 "patience", "ema_decay", "lr_schedule", "lr_warmup_epochs")
+                 "patience", "ema_decay", "lr_schedule", "lr_warmup_epochs", "weight_decay")
+
+
+def _non_negative_float(text: str) -> float:
+    """argparse type: a finite float >= 0, so a typo is a usage error, not a diverging run."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
 
 
 def train_job(args: argparse.Namespace):

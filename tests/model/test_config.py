@@ -54,15 +54,28 @@ def test_inference_config_names_the_sampler_as_the_sampler_takes_it():
     assert InferenceConfig(sampler="ddim", steps=5).ddim_steps == 5
 
 
-def test_train_sets_the_denoiser_depth():
-    def job(*extra):
-        argv = ["train", "--out", "x", *extra]
-        args = build_parser().parse_args(argv)
-        args.argv = argv  # what the CLI's main records for the build list
-        return train_job(args)
+def _train_job(*extra):
+    """The TrainJob of ``reachcast train --out x *extra``."""
+    argv = ["train", "--out", "x", *extra]
+    args = build_parser().parse_args(argv)
+    args.argv = argv  # what the CLI's main records for the build list
+    return train_job(args)
 
+
+def test_train_sets_the_denoiser_depth():
+    job = _train_job
     assert job().policy.n_layers == PolicyConfig().n_layers
     assert (job("--n-layers", "3", "--d-model", "96").policy.n_layers, job("--d-model", "96").policy.d_model) == (3, 96)
+
+
+def test_train_sets_the_weight_decay_and_refuses_a_negative_one(capsys):
+    job = _train_job
+    assert job().train.weight_decay == TrainConfig().weight_decay
+    assert job("--weight-decay", "0.05").train.weight_decay == 0.05
+    for bad in ("-0.1", "nan", "lots"):
+        with pytest.raises(SystemExit):
+            job("--weight-decay", bad)
+        assert "--weight-decay" in capsys.readouterr().err
 
 
 def test_train_and_brs_help_show_the_defaults_of_the_configs(capsys):
