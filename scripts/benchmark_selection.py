@@ -122,6 +122,8 @@ def main() -> int:
     args = parser.parse_args()
     if max(args.draws) > args.pool or min(args.draws) < K:
         parser.error(f"--draws must lie in [{K}, --pool]")
+    out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)  # before the pools: a new --out-dir must not lose an hour's work
     torch.set_num_threads(args.threads)
     started = time.time()
     cells: dict[str, dict] = {}
@@ -158,7 +160,6 @@ def main() -> int:
     meta = {"command": shlex.join(["python", *sys.argv]), "commit": commit, "bundles": hashes,
             "machine": f"{platform.machine()}, {args.threads} torch threads",
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seconds": round(time.time() - started)}
-    out = Path(args.out_dir)
     stem = "selection" if args.future_steps == 12 else f"selection_{args.future_steps}"
     (out / f"{stem}.json").write_text(json.dumps({**meta, "rows": rows, "cells": cells}, indent=1))
     lines = ["# minADE/minFDE@20 against M and the selection of the 20 (generated)", "",
