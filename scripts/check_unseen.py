@@ -157,6 +157,7 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out-dir", default=str(RESULTS))
     args = parser.parse_args()
+    Path(args.out_dir).mkdir(parents=True, exist_ok=True)  # before the work: a new folder must not lose the run
     torch.set_num_threads(args.threads)
     spec = EvalSpec(future_steps=args.future_steps, max_instants=args.max_instants)
     started, result = time.time(), {"command": shlex.join(["python", *sys.argv])}
