@@ -63,18 +63,17 @@ def _train_job(*extra):
 
 
 def test_train_sets_the_denoiser_depth():
-    job = _train_job
-    assert job().policy.n_layers == PolicyConfig().n_layers
-    assert (job("--n-layers", "3", "--d-model", "96").policy.n_layers, job("--d-model", "96").policy.d_model) == (3, 96)
+    assert _train_job().policy.n_layers == PolicyConfig().n_layers
+    assert (_train_job("--n-layers", "3", "--d-model", "96").policy.n_layers,
+            _train_job("--d-model", "96").policy.d_model) == (3, 96)
 
 
 def test_train_sets_the_weight_decay_and_refuses_a_negative_one(capsys):
-    job = _train_job
-    assert job().train.weight_decay == TrainConfig().weight_decay
-    assert job("--weight-decay", "0.05").train.weight_decay == 0.05
+    assert _train_job().train.weight_decay == TrainConfig().weight_decay
+    assert _train_job("--weight-decay", "0.05").train.weight_decay == 0.05
     for bad in ("-0.1", "nan", "lots"):
         with pytest.raises(SystemExit):
-            job("--weight-decay", bad)
+            _train_job("--weight-decay", bad)
         assert "--weight-decay" in capsys.readouterr().err
 
 
