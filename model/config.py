@@ -140,6 +140,17 @@ class TrainConfig:
     lr_warmup_epochs: int = 0  # linear warm-up of the policy's learning rate
     extra: dict[str, Any] = field(default_factory=dict)  # free-form notes carried into the manifest
 
+    def __post_init__(self):
+        # Checked here, before any work: a bad value found by the policy stage would cost the codec's training.
+        problems = list(_train_problems(self))
+        if problems:
+            raise ValueError("train config: " + "; ".join(problems))
+
+
+TRAIN_CONTEXTS = ("recording", "request")
+SELECT_BY = ("val_loss", "val_min_ade")
+LR_SCHEDULES = ("cosine", "constant")
+
 
 GUIDE_POINTS = ("provisional", "pred_x0")  # Algorithm 1's provisional draw A'_k, or the clean estimate
 SAMPLERS = ("ddpm", "ddim")
@@ -209,6 +220,29 @@ def _is_number(value: Any) -> bool:
 
 def _choice(name: str, value: Any, choices: tuple[str, ...]) -> str | None:
     return None if value in choices else f"{name} must be one of {list(choices)}, got {value!r}"
+
+
+def _train_problems(c: TrainConfig):
+    """Every field's problem, as one message each."""
+    checks = [_choice("train_context", c.train_context, TRAIN_CONTEXTS), _choice("select_by", c.select_by, SELECT_BY),
+              _choice("lr_schedule", c.lr_schedule, LR_SCHEDULES)]
+    for name, low in (("seed", 0), ("batch_size", 1), ("codec_epochs", 0), ("policy_epochs", 1),
+                      ("max_batches_per_epoch", 0), ("encode_beam", 1), ("val_stride", 1), ("augment_copies", 0),
+                      ("select_samples", 1), ("select_windows", 0), ("patience", 0), ("lr_warmup_epochs", 0)):
+        value = getattr(c, name)
+        if not _is_int(value) or value < low:
+            checks.append(f"{name} must be an integer >= {low}, got {value!r}")
+    for name, ok, rule in (("codec_lr", lambda v: v > 0, "> 0"), ("policy_lr", lambda v: v > 0, "> 0"),
+                           ("weight_decay", lambda v: v >= 0, ">= 0"), ("history_noise_m", lambda v: v >= 0, ">= 0"),
+                           ("augment_reflect", lambda v: 0 <= v <= 1, "in [0, 1]"),
+                           ("augment_scale", lambda v: v >= 1, ">= 1 (1: off)"),
+                           ("ema_decay", lambda v: 0 <= v < 1, "in [0, 1) (0: off)")):
+        value = getattr(c, name)
+        if not _is_number(value) or not ok(value):
+            checks.append(f"{name} must be a finite number {rule}, got {value!r}")
+    if not isinstance(c.extra, dict):
+        checks.append(f"extra must be a dict, got {type(c.extra).__name__}")
+    return [p for p in checks if p]
 
 
 def _inference_problems(c: InferenceConfig):

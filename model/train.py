@@ -134,8 +134,6 @@ def run_training(job: TrainJob) -> Path:
     train, val, policy_train, policy_val, provenance = job_windows(job, recordings)
     dc, cc, pc = job_configs(job)
     noisy_train = None
-    if job.train.history_noise_m < 0:
-        raise ValueError(f"history_noise_m must be >= 0, got {job.train.history_noise_m}")
     if job.train.history_noise_m > 0:  # 0: the policy trains exactly as before the option existed
         noisy_train = noisy_history_windows(recordings[0], policy_train, dc, job.train.train_context,
                                             job.train.history_noise_m)

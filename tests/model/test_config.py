@@ -2,7 +2,7 @@
 
 import pytest
 
-from model.cli.main import build_parser, train_job
+from model.cli.main import build_parser, main, train_job
 from model.config import DataConfig, InferenceConfig, PolicyConfig, TrainConfig, from_dict, to_dict
 
 
@@ -75,6 +75,48 @@ def test_train_sets_the_weight_decay_and_refuses_a_negative_one(capsys):
         with pytest.raises(SystemExit):
             _train_job("--weight-decay", bad)
         assert "--weight-decay" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"seed": -1}, "seed must be an integer >= 0"),
+    ({"batch_size": 0}, "batch_size must be an integer >= 1"),
+    ({"policy_epochs": 0}, "policy_epochs must be an integer >= 1"),
+    ({"codec_epochs": 1.5}, "codec_epochs must be an integer >= 0"),
+    ({"codec_lr": 0.0}, "codec_lr must be a finite number > 0"),
+    ({"policy_lr": float("nan")}, "policy_lr must be a finite number > 0"),
+    ({"weight_decay": -1e-4}, "weight_decay must be a finite number >= 0"),
+    ({"max_batches_per_epoch": -1}, "max_batches_per_epoch must be an integer >= 0"),
+    ({"encode_beam": 0}, "encode_beam must be an integer >= 1"),
+    ({"val_stride": 0}, "val_stride must be an integer >= 1"),
+    ({"augment_copies": -2}, "augment_copies must be an integer >= 0"),
+    ({"augment_reflect": 1.5}, r"augment_reflect must be a finite number in \[0, 1\]"),
+    ({"augment_scale": 0.5}, "augment_scale must be a finite number >= 1"),
+    ({"history_noise_m": -0.1}, "history_noise_m must be a finite number >= 0"),
+    ({"train_context": "oracle"}, "train_context must be one of"),
+    ({"select_by": "val_fde"}, "select_by must be one of"),
+    ({"select_samples": 0}, "select_samples must be an integer >= 1"),
+    ({"select_windows": -5}, "select_windows must be an integer >= 0"),
+    ({"patience": True}, "patience must be an integer >= 0"),
+    ({"ema_decay": 1.0}, r"ema_decay must be a finite number in \[0, 1\)"),
+    ({"lr_schedule": "step"}, "lr_schedule must be one of"),
+    ({"lr_warmup_epochs": -1}, "lr_warmup_epochs must be an integer >= 0"),
+    ({"extra": ["note"]}, "extra must be a dict"),
+])
+def test_train_config_checks_every_field(changes, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**changes)
+
+
+def test_train_config_reports_every_problem_at_once_and_the_cli_before_any_work(tmp_path, capsys):
+    with pytest.raises(ValueError) as err:
+        TrainConfig(batch_size=0, ema_decay=2.0)
+    assert "batch_size" in str(err.value) and "ema_decay" in str(err.value)
+    # Before this check, an EMA decay of 1.5 failed only when the policy stage began, after the codec's training.
+    out = tmp_path / "bundle"
+    assert main(["train", "--out", str(out), "--ema-decay", "1.5", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "reachcast train: error: train config: ema_decay must be a finite number in [0, 1)" in err
+    assert not out.exists()
 
 
 def test_train_and_brs_help_show_the_defaults_of_the_configs(capsys):

@@ -18,7 +18,7 @@ from model.diffusion.bits import bit2int
 from model.diffusion.train import policy_split, train_policy
 from model.instants import instants
 from model.scene import neighbor_context
-from model.train import TrainJob, noisy_history_windows, policy_windows, run_training
+from model.train import noisy_history_windows, policy_windows
 
 DC = DataConfig()
 SIGMA = 0.05
@@ -91,9 +91,8 @@ def test_the_policy_trains_on_a_fresh_draw_each_epoch_and_zero_noise_changes_not
     assert all(torch.equal(plain[k], zero[k]) for k in plain)
     with pytest.raises(ValueError, match="history_noise_m"):
         _train(noisy, SIGMA, None)
-    with pytest.raises(ValueError, match="history_noise_m"):
-        run_training(TrainJob(out=None, data_dir=None, train=TrainConfig(history_noise_m=-0.1),
-                              synthetic_recordings=2, progress=False))
+    with pytest.raises(ValueError, match="history_noise_m must be a finite number >= 0"):
+        TrainConfig(history_noise_m=-0.1)  # refused before any training starts
 
 
 def test_history_noise_round_trips_in_the_checkpoint(tmp_path):

@@ -16,7 +16,7 @@ from model.diffusion.selection import ValSet, val_min_ade
 from model.diffusion.train import policy_split, train_policy
 from model.instants import instants, request_windows
 from model.scene import neighbor_context, scene_features
-from model.train import TrainJob, job_windows
+from model.train import TrainJob, job_windows, policy_windows
 from model.training_loop import lr_factor
 
 DC = DataConfig()
@@ -102,7 +102,7 @@ def test_train_command_records_augment_scale_and_refuses_a_bad_one(tmp_path, cap
     assert train_job(args).train.augment_scale == 1.5
     assert main(["train", "--out", str(tmp_path / "b"), "--augment-copies", "1", "--augment-scale", "0.5",
                  "--quiet"]) == 2
-    assert "augment_scale must be >= 1" in capsys.readouterr().err
+    assert "augment_scale must be a finite number >= 1" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
 
 
@@ -118,7 +118,7 @@ def test_request_windows_carry_the_service_context():
     codec_train, _, policy_train, policy_val, _ = job_windows(job)
     assert len(codec_train) == len(policy_train) and (policy_val.future_len == 12).all()
     with pytest.raises(ValueError, match="train_context"):
-        job_windows(dataclasses.replace(job, train=TrainConfig(train_context="oracle")))
+        policy_windows(recs, DC, "oracle")
 
 
 @pytest.fixture(scope="module")
