@@ -162,7 +162,7 @@ PRECISIONS = ("fp32", "bf16")  # the network's arithmetic at serving time (model
 FINAL_TOKENS = ("threshold", "sample")
 # Inference keys added to format 2 after bundles were written with it, and the value that is what those
 # bundles did (frozen here, not today's default): a manifest without such a key reads as that value.
-INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0}
+INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0, "compile_guidance": False}
 # How representatives are chosen when a request draws more than it returns (model.representatives); "none",
 # the value of bundles written before there was a choice, means the first method, k-medoids.
 SELECTIONS = ("none", *REPRESENTATIVE_SELECTIONS)
@@ -192,6 +192,9 @@ class InferenceConfig:
     default_tokens: int = 3  # forecast length, in tokens, of a request without num_tokens
     precision: str = "fp32"  # network arithmetic: "fp32", or "bf16" (weights cast once; AMX matmuls on x86)
     compile: bool = False  # torch.compile the denoiser (inductor; compiled at load, minutes on 2 cores)
+    # torch.compile the BRS lookup of guidance's by-hand gradient (table decoding; model.reach.compiled_gradient):
+    # one graph for every token count and batch, compiled at load (about a minute on 2 cores).
+    compile_guidance: bool = False
     default_draw: int = 0  # samples drawn for a request without `draw` (0: its num_samples)
     selection: str = "none"  # how representatives of the draw are chosen (SELECTIONS; "none": k-medoids)
     final_tokens: str = "threshold"  # last step: round the expected bits, or "sample" each code (FINAL_TOKENS)
@@ -272,6 +275,7 @@ def _inference_problems(c: InferenceConfig):
         value = getattr(c, name)
         if not _is_int(value) or value < low:
             checks.append(f"{name} must be an integer >= {low}, got {value!r}")
-    if not isinstance(c.compile, bool):
-        checks.append(f"compile must be true or false, got {c.compile!r}")
+    for name in ("compile", "compile_guidance"):
+        if not isinstance(getattr(c, name), bool):
+            checks.append(f"{name} must be true or false, got {getattr(c, name)!r}")
     return [p for p in checks if p]

@@ -130,7 +130,11 @@ class Forecaster:
         self._fallen_back: set[str] = set()  # precisions this CPU cannot run, already logged
         # Guidance's gradient by hand (the table decoding, model.reach.runtime); benchmarks set False for autograd's.
         self.closed_form_guidance = True
+        # Its BRS lookup through torch.compile (the inference config's compile_guidance); benchmarks flip it.
+        self.compile_guidance = self.inference.compile_guidance
         self.network()  # cast (and compile) at load, not on the first request
+        if self.compile_guidance and self.reach is not None:
+            self.reach.compiled_gradient()
 
     @property
     def ddim_steps(self) -> int | None:

@@ -5,8 +5,10 @@ variant forecasts the same batches with the same seeds as ``model.evaluate`` (64
 seed ``seed * 100003 + batch``), 20 samples, the bundle's sampler and guidance scale. Reported per scene
 and averaged: minADE/minFDE, sample feasibility, their differences to the reference variant (the first,
 ``module`` = the nn.Modules in fp32 by default), and token agreement (share of sampled tokens, and of
-whole samples, equal to the reference's). A variant ``NAME@N`` draws with seed N instead: ``module@1``
-shows how much the metrics move with the seed alone, the yardstick for the others. Issue 14's bar:
+whole samples, equal to the reference's). ``+compile`` compiles the denoiser, ``+cguide`` guidance's
+gradient (``fp32+cguide``; ``module+cguide``: the nn.Modules with the compiled gradient). A variant
+``NAME@N`` draws with seed N instead: ``module@1`` shows how much the metrics move with the seed alone,
+the yardstick for the others. Issue 14's bar:
 |dADE|, |dFDE| <= 0.003 m and |dfeasibility| <= 0.002 on the average (every scene is listed too).
 
     python scripts/benchmark_precision.py --data-dir /work/shared/data/eth_ucy [--variants module fp32 bf16] \
@@ -39,12 +41,20 @@ BAR = {"ade": 0.003, "fde": 0.003, "feasibility": 0.002}
 
 def network(fc: Forecaster, name: str):
     name = name.partition("@")[0]  # "@N": the same network drawing with seed N (the metrics' seed noise)
-    if name == "module":
+    base, *extra = name.split("+")
+    if "cguide" in extra:  # guidance's lookup gradient compiled (compile_guidance), before timing
+        fc.compile_guidance = True
+        fc.reach.compiled_gradient()
+    if base == "module":
         return fc.policy
-    precision, _, extra = name.partition("+")
-    net = InferencePolicy(fc.policy, precision, compile=extra == "compile")
+    net = InferencePolicy(fc.policy, base, compile="compile" in extra)
     net.warm_up(fc.policy.cfg.max_tokens)
     return net
+
+
+def use_guidance(fc: Forecaster, name: str) -> None:
+    """Guide with the compiled gradient where the variant's name says ``+cguide``, else the eager one."""
+    fc.compile_guidance = "cguide" in name.partition("@")[0].split("+")
 
 
 def draw(fc: Forecaster, w, spec: EvalSpec, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -69,6 +79,7 @@ def scene_rows(fc: Forecaster, nets: dict, data_dir: str, scene: str, spec: Eval
     rows, ref = [], None
     for name, net in nets.items():
         fc.net = net
+        use_guidance(fc, name)
         t0 = time.perf_counter()
         seed = name.partition("@")[2]
         traj, tokens, feas = draw(fc, w, dataclasses.replace(spec, seed=int(seed)) if seed else spec, scale)

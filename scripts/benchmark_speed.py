@@ -7,8 +7,9 @@ hand-written inference forward, model.diffusion.inference), ``bf16`` (its weight
 bfloat16, AMX matmuls) and ``bf16+compile`` / ``fp32+compile`` (torch.compile, inductor CPU, compiled
 before timing). Further modifiers, for before/after timings: ``+autograd`` (guidance's gradient by
 autograd instead of by hand; without it every variant, ``module`` too, guides by hand) and ``+unpacked``
-(bf16 weights not packed for oneDNN):
-``bf16+autograd+unpacked`` is the bf16 path before both. Workloads: 1, 8, 64 and 256 agents x 20
+(bf16 weights not packed for oneDNN): ``bf16+autograd+unpacked`` is the bf16 path before both. ``+cguide``
+runs the BRS lookup of guidance's by-hand gradient through torch.compile (the bundle setting
+``compile_guidance``), compiled before timing. Workloads: 1, 8, 64 and 256 agents x 20
 samples, 3 tokens, guided (the checkpoint's ``default_guidance_scale``) and unguided, with the bundle's
 sampler (``--samplers`` for others).
 Histories are synthetic walkers (8 points, seeded). After a warm-up, ``--rounds`` timed calls
@@ -101,6 +102,9 @@ def build_variants(fc: Forecaster, names: list[str]) -> tuple[dict, dict]:
         else:
             nets[name] = InferencePolicy(fc.policy, base, compile="compile" in extra, pack="unpacked" not in extra)
             nets[name].warm_up(fc.policy.cfg.max_tokens)
+        if "cguide" in extra:  # compile guidance's lookup gradient now (one graph), not while timing
+            use_variant(fc, name, nets[name])
+            fc.reach.compiled_gradient()
         build_s[name] = time.perf_counter() - t0
         print(f"variant {name}: ready in {build_s[name]:.1f} s", flush=True)
     return nets, build_s
@@ -143,6 +147,7 @@ def use_variant(fc: Forecaster, name: str, net) -> None:
     """Sample with this variant's network, and with autograd's guidance gradient where its name says so."""
     fc.net = net
     fc.closed_form_guidance = "autograd" not in name.split("+")
+    fc.compile_guidance = "cguide" in name.split("+")
 
 
 def time_workload(fc: Forecaster, nets: dict, agents: int, scale: float,

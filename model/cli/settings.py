@@ -42,6 +42,7 @@ HELP = {
     "default_tokens": "forecast length (tokens) of a request that gives none",
     "precision": "network arithmetic at serving time",
     "compile": "torch.compile the denoiser",
+    "compile_guidance": "torch.compile the reachability lookup of guidance's gradient (compiled at load)",
     "default_draw": "samples drawn for a request without draw (0: its num_samples)",
     "selection": "how representatives are chosen when draw > num_samples",
     "final_tokens": "last reverse step: threshold the expected bits, or sample each code from the denoiser",

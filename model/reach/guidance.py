@@ -18,6 +18,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -126,6 +128,30 @@ def soft_log_feasibility(field: ReachField, history: torch.Tensor, future: torch
     return logs.sum(dim=2).mean(dim=1)
 
 
+def feasibility_points_gradient(field: ReachField, softness: float, points: torch.Tensor, state_idx: torch.Tensor,
+                                target_idx: torch.Tensor, rows: tuple[torch.Tensor, ...],
+                                weight: torch.Tensor) -> torch.Tensor:
+    """d sum_b log p_b / d points for the points [history, future] (B, P, 2) -> (B, P, 2).
+
+    state_idx, target_idx (S,) long: the checked states and their targets (``_Transitions``, S = tau * C);
+    rows: a ``LookupRows`` as the tuple of its fields (B * S,); weight (B, S, 1): d log p / d sigmoid term,
+    0 for invalid states. No Python loop over tokens or rows, so one compiled graph serves every token count
+    and batch size (``model.reach.compiled_gradient``).
+    """
+    b = points.shape[0]
+    states = states_from_positions(points, field.dt)
+    v, d_s, d_t = field.value_and_grad(states[:, state_idx].reshape(-1, 4), states[:, target_idx].reshape(-1, 4),
+                                       LookupRows(*rows))
+    g_v = torch.sigmoid(v / softness).view(b, -1, 1) * weight
+    g_states = torch.zeros_like(states)
+    g_states.index_add_(1, state_idx, g_v * d_s.view(b, -1, 4))
+    g_states.index_add_(1, target_idx, g_v * d_t.view(b, -1, 4))
+    return states_vjp(points, field.dt, g_states)
+
+
+PointsGradient = Callable[..., torch.Tensor]  # feasibility_points_gradient's signature after (field, softness)
+
+
 class SoftFeasibilityGradient:
     """``grad(future) = d sum_b soft_log_feasibility(...)_b / d future``, (B, T, 2), by hand instead of autograd.
 
@@ -134,23 +160,26 @@ class SoftFeasibilityGradient:
     constants) is made on the first call for each number of tokens and kept. The BRS lookup's and the
     states' derivatives are local (``ReachField.value_and_grad``, ``states_vjp``), so no graph is needed:
     a fraction of autograd's ops at guidance sizes, where the op count is the cost. Points after the last
-    whole chunk get 0.
+    whole chunk get 0. points_gradient: ``feasibility_points_gradient`` bound to this field and softness, e.g.
+    compiled (``CompiledFeasibilityGradient``); None: that function, eager.
     """
 
     def __init__(self, field: ReachField, history: torch.Tensor, set_index: torch.Tensor, chunk_steps: int,
-                 softness: float, history_lengths: torch.Tensor | None = None):
+                 softness: float, history_lengths: torch.Tensor | None = None,
+                 points_gradient: PointsGradient | None = None):
         self.field, self.history, self.set_index = field, history, set_index
         self.chunk_steps, self.softness, self.history_lengths = chunk_steps, softness, history_lengths
-        self._by_tau: dict[int, tuple[_Transitions, LookupRows, torch.Tensor]] = {}
+        self.points_gradient = points_gradient or functools.partial(feasibility_points_gradient, field, softness)
+        self._by_tau: dict[int, tuple[_Transitions, tuple[torch.Tensor, ...], torch.Tensor]] = {}
 
-    def _prepared(self, tau: int) -> tuple[_Transitions, LookupRows, torch.Tensor]:
+    def _prepared(self, tau: int) -> tuple[_Transitions, tuple[torch.Tensor, ...], torch.Tensor]:
         if tau not in self._by_tau:
             b = self.history.shape[0]
             t = _Transitions.of(self.history, tau, self.chunk_steps, self.history_lengths)
             rows = self.field.lookup_rows(t.rows(self.set_index), t.steps_to_go.expand(b, -1).reshape(-1))
             # d/dv of mean_tau sum_C log sigmoid(-v / eps) is -sigmoid(v / eps) / (eps tau); 0 for invalid states
             weight = t.valid.reshape(b, -1, 1).to(self.history.dtype) * (-1.0 / (self.softness * tau))
-            self._by_tau[tau] = (t, rows, weight)
+            self._by_tau[tau] = (t, tuple(getattr(rows, f.name) for f in dataclasses.fields(rows)), weight)
         return self._by_tau[tau]
 
     def __call__(self, future: torch.Tensor) -> torch.Tensor:
@@ -158,15 +187,8 @@ class SoftFeasibilityGradient:
         if tau == 0:
             return torch.zeros_like(future)
         t, rows, weight = self._prepared(tau)
-        pts = t.points(self.history, future)
-        states = states_from_positions(pts, self.field.dt)
-        v, d_s, d_t = self.field.value_and_grad(states[:, t.state_idx].reshape(-1, 4),
-                                                states[:, t.target_idx].reshape(-1, 4), rows)
-        g_v = torch.sigmoid(v / self.softness).view(b, -1, 1) * weight
-        g_states = torch.zeros_like(states)
-        g_states.index_add_(1, t.state_idx, g_v * d_s.view(b, -1, 4))
-        g_states.index_add_(1, t.target_idx, g_v * d_t.view(b, -1, 4))
-        g_points = states_vjp(pts, self.field.dt, g_states)[:, self.history.shape[1]:]
+        g_points = self.points_gradient(t.points(self.history, future), t.state_idx, t.target_idx, rows,
+                                        weight)[:, self.history.shape[1]:]
         if g_points.shape[1] == future.shape[1]:
             return g_points
         return torch.cat([g_points, future.new_zeros(b, future.shape[1] - g_points.shape[1], 2)], 1)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,6 +20,9 @@ from model.diffusion.bits import code_log_probs, code_probs_vjp
 from model.diffusion.sampler import GuidanceHook
 from model.reach.field import ReachField
 from model.reach.guidance import SoftFeasibilityGradient, feasibility_hard, make_guidance, select_sets
+
+if TYPE_CHECKING:
+    from model.reach.compiled_gradient import CompiledFeasibilityGradient
 
 
 def pad_histories(histories: list[np.ndarray], keep: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -53,6 +57,7 @@ class ReachRuntime:
     def __init__(self, field: ReachField, cfg: ReachConfig, chunk_steps: int, history_keep: int):
         self.field, self.cfg, self.chunk_steps = field, cfg, chunk_steps
         self.history_keep = max(history_keep, chunk_steps + 1)  # a transition needs C states + 1 point
+        self._compiled_gradient: CompiledFeasibilityGradient | None = None
 
     @classmethod
     def from_tensors(cls, cfg: ReachConfig, tensors: dict[str, torch.Tensor], data_cfg: DataConfig,
@@ -77,6 +82,17 @@ class ReachRuntime:
         return feasibility_hard(self.field, rows.points, fut, rows.sets, self.chunk_steps,
                                 rows.lengths).double().numpy()
 
+    def compiled_gradient(self) -> CompiledFeasibilityGradient:
+        """The feasibility gradient through torch.compile, made and compiled on the first call (minutes on 2
+        cores; the Forecaster calls this at load when its inference config says ``compile_guidance``)."""
+        if self._compiled_gradient is None:
+            from model.reach.compiled_gradient import CompiledFeasibilityGradient  # imports torch's compiler
+
+            compiled = CompiledFeasibilityGradient(self.field, self.cfg.softness)
+            compiled.warm_up(self.history_keep, self.chunk_steps)
+            self._compiled_gradient = compiled
+        return self._compiled_gradient
+
     def guidance_hook(self, forecaster, rows: HistoryRows, frame: tuple[np.ndarray, np.ndarray, np.ndarray],
                       closed_form: bool = True):
         """grad_log_p(A (B_g, tau, n_bits), k) -> (B_g, tau, n_bits) for these rows (unscaled).
@@ -85,7 +101,8 @@ class ReachRuntime:
         both already, for the final feasibility and the decoding). The relaxation (bit temperature, soft
         decoding) is the forecaster's ``inference`` config. With the table decoding the gradient is
         computed by hand (``closed_form``: the same derivatives as autograd, to float rounding, in a
-        fraction of the ops); ``closed_form=False`` and the code-vector decoding use autograd.
+        fraction of the ops), its BRS lookup through ``compiled_gradient`` where the forecaster's
+        ``compile_guidance`` is on; ``closed_form=False`` and the code-vector decoding use autograd.
         """
         codec = forecaster.codec
         temperature = forecaster.inference.bit_temperature
@@ -94,7 +111,8 @@ class ReachRuntime:
             # exactly once the code probabilities are one-hot.
             table = forecaster.table_tensor.flatten(1)  # (n_codes, C * 2)
             if closed_form:
-                return self._table_hook(table, temperature, forecaster.geo, rows, frame)
+                compiled = self.compiled_gradient() if forecaster.compile_guidance else None
+                return self._table_hook(table, temperature, forecaster.geo, rows, frame, compiled)
 
             def relative_chunks(probs: torch.Tensor) -> torch.Tensor:
                 return (probs @ table).unflatten(-1, (self.chunk_steps, 2))
@@ -113,10 +131,11 @@ class ReachRuntime:
         return self.hook(decode_bits, rows)
 
     def _table_hook(self, table: torch.Tensor, temperature: float, geo, rows: HistoryRows,
-                    frame: tuple[np.ndarray, np.ndarray, np.ndarray]) -> GuidanceHook:
+                    frame: tuple[np.ndarray, np.ndarray, np.ndarray],
+                    compiled: CompiledFeasibilityGradient | None = None) -> GuidanceHook:
         """The table decoding's hook with the gradient by hand: each stage's vector-Jacobian product, last first."""
         feasibility_grad = SoftFeasibilityGradient(self.field, rows.points, rows.sets, self.chunk_steps,
-                                                   self.cfg.softness, rows.lengths)
+                                                   self.cfg.softness, rows.lengths, compiled)
 
         def grad_log_p(bits: torch.Tensor, k: int) -> torch.Tensor:
             probs = code_log_probs(bits, temperature).exp()
