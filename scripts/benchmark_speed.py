@@ -115,9 +115,12 @@ def matmul_peaks(reps: int = 5) -> list[dict]:
     rows = []
     for dtype in (torch.bfloat16, torch.float32):
         for name, (m, k, n) in MATMUL_SHAPES.items():
+            slow = dtype == torch.bfloat16 and not native_bf16()  # torch's reference path: ~1 GFLOP/s
+            if slow and m * k * n > 1e9:
+                continue  # minutes for 2048^3; the denoiser's shapes tell the same
             a, b = torch.randn(m, k, dtype=dtype), torch.randn(k, n, dtype=dtype)
             work = 4e9 if dtype == torch.bfloat16 else 1e9  # FLOPs per timed rep: ~2 ms at either peak
-            inner = max(1, int(work / (2 * m * k * n)))
+            inner = 1 if slow else max(1, int(work / (2 * m * k * n)))
             ts = []
             for r in range(reps + 1):
                 t0 = time.perf_counter()
@@ -125,6 +128,8 @@ def matmul_peaks(reps: int = 5) -> list[dict]:
                     torch.mm(a, b)
                 if r:
                     ts.append((time.perf_counter() - t0) / inner)
+                if slow and r >= 1:
+                    break  # one timed rep of the slow path
             rows.append({"dtype": str(dtype).removeprefix("torch."), "shape": name, "m": m, "k": k, "n": n,
                          "gflops": 2 * m * k * n / min(ts) / 1e9})
     return rows

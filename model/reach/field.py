@@ -41,7 +41,9 @@ def _corner_setup(sizes, index: torch.Tensor, coords: torch.Tensor):
     arithmetic, is what this costs at guidance sizes.
     """
     n = coords.shape[0]
-    hi, top, strides, offsets = _corner_constants(tuple(sizes), coords.dtype, str(coords.device))
+    # Traced by torch.compile (compile_guidance), the constants become part of the graph: no cache needed there.
+    constants = _corner_constants.__wrapped__ if torch.compiler.is_compiling() else _corner_constants
+    hi, top, strides, offsets = constants(tuple(sizes), coords.dtype, str(coords.device))
     first = coords[:, :3]
     slopes = torch.cat([((first >= 0.0) & (first <= hi)).to(coords.dtype), coords.new_ones(n, 1)], 1)
     c = torch.cat([torch.minimum(first.clamp(min=0.0), hi), torch.remainder(coords[:, 3:], float(sizes[3]))], 1)

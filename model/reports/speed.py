@@ -21,6 +21,12 @@ def peaks(res: dict) -> dict[str, float]:
     return out
 
 
+def built(res: dict, modifier: str) -> str:
+    """How long the variants with ``+modifier`` took to compile, or that this run has none."""
+    times = [f"{k} {v:.0f} s" for k, v in res["build_s"].items() if modifier in k.split("+")]
+    return ", ".join(times) if times else "none in this run"
+
+
 def find(rows: list[dict], variant: str, agents: int, guided: bool, sampler: str) -> dict | None:
     return next((r for r in rows if (r["variant"], r["agents"], r["guided"], r["sampler"]) ==
                  (variant, agents, guided, sampler)), None)
@@ -33,11 +39,13 @@ def workload_table(res: dict) -> list[str]:
            "| achieved GFLOP/s | % of bf16 peak | % of fp32 peak |",
            "|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for r in res["workloads"]:
-        share16, share32 = (100 * r["achieved_gflops"] / pk[d] for d in ("bfloat16", "float32"))
+        share16, share32 = (f"{100 * r['achieved_gflops'] / pk[d]:.1f}%" for d in ("bfloat16", "float32"))
+        if pk["bfloat16"] < pk["float32"]:
+            share16 = "n/a"  # no bf16 matrix kernels: that "peak" is torch's reference path, no limit of the machine
         out.append(f"| {r['variant']} | {r['sampler']} | {r['agents']} | {'yes' if r['guided'] else 'no'} "
                    f"| {r['rounds']} | {f1(r['p50_ms'])} | {f1(r['p99_ms'])} | {f1(r.get('cpu_p50_ms'))} "
                    f"| {r['agent_forecasts_per_s']:.0f} "
-                   f"| {r['gflop_per_forecast']:.3f} | {f1(r['achieved_gflops'])} | {share16:.1f}% | {share32:.1f}% |")
+                   f"| {r['gflop_per_forecast']:.3f} | {f1(r['achieved_gflops'])} | {share16} | {share32} |")
     return out
 
 
@@ -144,10 +152,12 @@ def render(res: dict, md: Path) -> None:
              "`module` = the nn.Modules in fp32 (the forward before issue 14); `fp32` / `bf16` = "
              "model/diffusion/inference.py at that precision (eager fp32 runs the modules' own "
              "forward, the faster in fp32; bf16 and the compiled variants the hand-written one); `+compile` = "
-             "torch.compile (inductor, dynamic shapes, freezing), compiled before timing in "
-             + ", ".join(f"{k} {v:.0f} s" for k, v in res["build_s"].items() if "compile" in k) + "; `+autograd` = "
+             "torch.compile (inductor, dynamic shapes, freezing), compiled before timing ("
+             + built(res, "compile") + "); `+autograd` = "
              "guidance's gradient by autograd instead of by hand, `+unpacked` = bf16 weights not packed for oneDNN "
-             "(both: the code before the 2026-12-15 overhead work). FLOPs: "
+             "(both: the code before the 2026-12-15 overhead work), `+cguide` = guidance's BRS lookup gradient "
+             "through torch.compile (the bundle setting `compile_guidance`), compiled before timing ("
+             + built(res, "cguide") + "). FLOPs: "
              "FlopCounterMode (matmul-like ops, guidance backward included) on the fp32 forward; "
              "achieved = FLOPs / p50.",
              "", "## Matmul peaks (same run)", "", "| dtype | shape | GFLOP/s |", "|---|---|---:|",
