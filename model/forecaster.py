@@ -133,8 +133,8 @@ class Forecaster:
         # Its BRS lookup through torch.compile (the inference config's compile_guidance); benchmarks flip it.
         self.compile_guidance = self.inference.compile_guidance
         self.network()  # cast (and compile) at load, not on the first request
-        if self.compile_guidance and self.reach is not None:
-            self.reach.compiled_gradient()
+        if self.compile_guidance and self.reach is not None and self.inference.soft_decode == "table":
+            self.reach.compiled_gradient()  # only the table decoding's by-hand gradient uses it
 
     @property
     def ddim_steps(self) -> int | None:

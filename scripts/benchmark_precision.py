@@ -43,7 +43,6 @@ def network(fc: Forecaster, name: str):
     name = name.partition("@")[0]  # "@N": the same network drawing with seed N (the metrics' seed noise)
     base, *extra = name.split("+")
     if "cguide" in extra:  # guidance's lookup gradient compiled (compile_guidance), before timing
-        fc.compile_guidance = True
         fc.reach.compiled_gradient()
     if base == "module":
         return fc.policy

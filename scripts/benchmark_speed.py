@@ -103,7 +103,6 @@ def build_variants(fc: Forecaster, names: list[str]) -> tuple[dict, dict]:
             nets[name] = InferencePolicy(fc.policy, base, compile="compile" in extra, pack="unpacked" not in extra)
             nets[name].warm_up(fc.policy.cfg.max_tokens)
         if "cguide" in extra:  # compile guidance's lookup gradient now (one graph), not while timing
-            use_variant(fc, name, nets[name])
             fc.reach.compiled_gradient()
         build_s[name] = time.perf_counter() - t0
         print(f"variant {name}: ready in {build_s[name]:.1f} s", flush=True)

@@ -56,6 +56,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
     """The TrainConfig recipe options (defaults: the old recipe); all are recorded in the manifest."""
+    from model.config import LR_SCHEDULES, SELECT_BY, TRAIN_CONTEXTS
+
     g = p.add_argument_group("recipe")
     g.add_argument("--augment-copies", type=int, default=tc.augment_copies,
                    help="extra copies of every training recording, randomly rotated (and mirrored)")
@@ -66,14 +68,14 @@ def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
     g.add_argument("--history-noise", dest="history_noise_m", type=float, default=tc.history_noise_m,
                    metavar="METRES", help="std of Gaussian noise on every observed history point the policy sees "
                    "(its own and its neighbours', drawn afresh each epoch; the futures stay true; 0: off)")
-    g.add_argument("--train-context", choices=("recording", "request"), default=tc.train_context,
+    g.add_argument("--train-context", choices=TRAIN_CONTEXTS, default=tc.train_context,
                    help="policy context from every track of the recording, or as the service computes it")
-    g.add_argument("--select-by", choices=("val_loss", "val_min_ade"), default=tc.select_by,
+    g.add_argument("--select-by", choices=SELECT_BY, default=tc.select_by,
                    help="policy epoch kept: lowest val denoising loss, or lowest val minADE@20")
     g.add_argument("--patience", type=int, default=tc.patience,
                    help="early stop after this many epochs without a better one (0: never)")
     g.add_argument("--ema-decay", type=float, default=tc.ema_decay, help="EMA of the policy weights (0: off)")
-    g.add_argument("--lr-schedule", choices=("cosine", "constant"), default=tc.lr_schedule,
+    g.add_argument("--lr-schedule", choices=LR_SCHEDULES, default=tc.lr_schedule,
                    help="policy learning rate after the warm-up")
     g.add_argument("--lr-warmup-epochs", type=int, default=tc.lr_warmup_epochs,
                    help="linear warm-up epochs of the policy learning rate")

@@ -83,8 +83,8 @@ class ReachRuntime:
                                 rows.lengths).double().numpy()
 
     def compiled_gradient(self) -> CompiledFeasibilityGradient:
-        """The feasibility gradient through torch.compile, made and compiled on the first call (minutes on 2
-        cores; the Forecaster calls this at load when its inference config says ``compile_guidance``)."""
+        """The feasibility gradient through torch.compile, made and compiled on the first call (about a minute
+        on 2 cores; the Forecaster calls this at load when its inference config says ``compile_guidance``)."""
         if self._compiled_gradient is None:
             from model.reach.compiled_gradient import CompiledFeasibilityGradient  # imports torch's compiler
 
