@@ -199,7 +199,7 @@ class InferenceConfig:
     selection: str = "none"  # how representatives of the draw are chosen (SELECTIONS; "none": k-medoids)
     final_tokens: str = "threshold"  # last step: round the expected bits, or "sample" each code (FINAL_TOKENS)
     # Std of the start noise A_K (1: the model's prior N(0, I)): a sampler temperature. Chosen on the val split
-    # (scripts/select_noise_scale.py), never on a test scene.
+    # (scripts/select_sampler_setting.py), never on a test scene.
     noise_scale: float = 1.0
 
     def __post_init__(self):
