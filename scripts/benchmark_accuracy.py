@@ -85,6 +85,10 @@ _NEW_L4 = _retrained_policy("folds_new", f"{_NEW_RECIPE} --n-layers 4")
 _NEW_WD = _retrained_policy("folds_new", f"{_NEW_RECIPE} --weight-decay 0.05")
 _BASELINE = ("{py} -m model.cli.main train-baseline --kind {kind} --codec-from {root}/folds/{scene} "
              "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads {threads} --quiet")
+# The autoregressive baseline on the new recipe's codec, context, augmentation and EMA (epochs still chosen by
+# the val loss: the baselines have no val-minADE selection).
+_AR_NEW = (_BASELINE.replace("{kind}", "autoregressive").replace("/folds/", "/folds_new/")
+           + " --train-context request --augment-copies 1 --ema-decay 0.995")
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,7 @@ ROWS = (
     Row("dbc_g", "Diffusion-BC + guidance", "folds_dbc", 1.0, _BASELINE.replace("{kind}", "diffusion-bc")),
     Row("ar", "Transformer-discrete (AR)", "folds_ar", 0.0, _BASELINE.replace("{kind}", "autoregressive"),
         curve=True),
+    Row("ar_new", "Transformer-discrete (AR), new recipe (epoch by val loss)", "folds_ar_new", 0.0, _AR_NEW),
     Row("mlp", "ours, MLP denoiser", "folds_mlp", 1.0, _MLP),
     Row("ours_ng", "ours, no guidance", "folds", 0.0, _OURS, curve=True),
     Row("plainvq", "ours, plain VQ-VAE", "folds_plainvq", 1.0, _OURS + " --plain-vq"),
@@ -144,6 +149,8 @@ ROWS = (
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),
     Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),
+    Row("new_plainvq", "new recipe, plain VQ-VAE (full), DDIM-5", "folds_new_plainvq", 1.0, f"{_NEW} --plain-vq",
+        ddim_steps=5),
     Row("long_ddim", "new recipe, 4x steps (full), DDIM-5", "folds_long", 1.0, _LONG, ddim_steps=5),
     Row("long_ng_ddim", "new recipe, 4x steps, no guidance, DDIM-5", "folds_long", 0.0, _LONG, ddim_steps=5),
     Row("long_rep", f"new recipe, 4x steps (full), DDIM-5, 20 representatives of {REP_DRAW} (selection from M "

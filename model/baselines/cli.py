@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from model.cli.help import DefaultsHelpFormatter
+from model.config import TRAIN_CONTEXTS
 
 
 def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
@@ -25,6 +26,11 @@ def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--beam", type=int, default=0,
                    help="closed-loop encoding beam of the autoregressive targets (0: the bundle's)")
     p.add_argument("--val-stride", type=int, default=2, help="use every n-th validation window")
+    p.add_argument("--train-context", choices=TRAIN_CONTEXTS, default="recording",
+                   help="training windows' social context: every track of the recording, or the service's")
+    p.add_argument("--augment-copies", type=int, default=0,
+                   help="rotated (half also mirrored) copies of every training recording")
+    p.add_argument("--ema-decay", type=float, default=0.0, help="EMA of the weights, saved instead (0: off)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run_train_baseline)
@@ -49,7 +55,8 @@ def run_train_baseline(args: argparse.Namespace) -> int:
         data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
         diffusion=DiffusionBCConfig(d_model=args.d_model), autoregressive=ARConfig(d_model=args.d_model),
         train=BaselineTrainConfig(seed=args.seed, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                                  max_batches_per_epoch=args.max_batches),
+                                  max_batches_per_epoch=args.max_batches, train_context=args.train_context,
+                                  augment_copies=args.augment_copies, ema_decay=args.ema_decay),
         encode_beam=args.beam, val_stride=args.val_stride, progress=not args.quiet,
         build=command_step(args.argv, args.out))
     path = run_baseline_training(job)

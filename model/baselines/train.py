@@ -42,6 +42,16 @@ class BaselineTrainConfig:
     lr: float = 1e-3  # AdamW, cosine-annealed over the epochs
     weight_decay: float = 1e-4
     max_batches_per_epoch: int = 400  # 0: the whole split each epoch
+    # The new recipe's data and weight options, as ``TrainConfig`` names and checks them (defaults: the old one).
+    # Epochs are still chosen by the validation loss: the val minADE needs a sampler per kind.
+    train_context: str = "recording"  # the windows' context: "recording" (every track) or "request" (the service's)
+    augment_copies: int = 0  # rotated (and half of them mirrored) copies of every training recording
+    ema_decay: float = 0.0  # EMA of the weights, validated and saved instead of the last step (0: off)
+
+    def windows_config(self, val_stride: int) -> TrainConfig:
+        """The ``TrainConfig`` that makes this job's windows; it checks the shared options when made."""
+        return TrainConfig(seed=self.seed, val_stride=val_stride, train_context=self.train_context,
+                           augment_copies=self.augment_copies, ema_decay=self.ema_decay)
 
 
 @dataclass(frozen=True)
@@ -64,7 +74,8 @@ class BaselineJob:
 def _fit(model: nn.Module, train: Split, val: Split, tc: BaselineTrainConfig, min_history: int, desc: str,
          progress: bool) -> dict:
     """Train ``model`` in place (the epoch of lowest validation loss kept); returns its metrics."""
-    plan = FitPlan(tc.epochs, tc.lr, tc.weight_decay, tc.batch_size, tc.max_batches_per_epoch, tc.seed)
+    plan = FitPlan(tc.epochs, tc.lr, tc.weight_decay, tc.batch_size, tc.max_batches_per_epoch, tc.seed,
+                   ema_decay=tc.ema_decay)
     result = fit(model, train, val, plan, min_history, desc, progress)
     return {"val_loss": result.best["val_loss"], "best_epoch": result.best["epoch"], "epochs": len(result.history),
             "epoch_seconds": result.epoch_seconds()}
@@ -116,11 +127,11 @@ def run_baseline_training(job: BaselineJob) -> Path:
         raise ValueError(f"unknown baseline kind {job.kind!r}; expected one of {KINDS}")
     if job.train.epochs < 1 or job.train.batch_size < 1:
         raise ValueError("epochs and batch_size must be >= 1")
+    windows_config = job.train.windows_config(job.val_stride)  # a bad option fails here, before any loading
     source = load_model(job.codec_from)
     t0 = time.time()
-    _, _, train, val, provenance = job_windows(TrainJob(  # the policy windows (recording context here)
-        out=job.out, data_dir=job.data_dir, scene=job.scene, data=source.data_cfg,
-        train=TrainConfig(seed=job.train.seed, val_stride=job.val_stride),
+    _, _, train, val, provenance = job_windows(TrainJob(  # the policy windows, with the job's context
+        out=job.out, data_dir=job.data_dir, scene=job.scene, data=source.data_cfg, train=windows_config,
         synthetic_recordings=job.synthetic_recordings, progress=job.progress))
     if not len(train) or not len(val):
         raise ValueError(f"no training or validation windows (train {len(train)}, val {len(val)})")
@@ -128,6 +139,7 @@ def run_baseline_training(job: BaselineJob) -> Path:
     torch.manual_seed(job.train.seed)  # before the model is built: the seed fixes its initial weights too
     _, metrics, configs, modules = trainer(job, source, train, val)
     metrics["train_seconds"] = round(time.time() - t0, 1)
+    metrics["train_windows"] = len(train)  # augmented copies included
     info = {
         "name": f"{job.kind}-{provenance.get('scene', provenance['source'])}", "version": software_version(),
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),

@@ -221,6 +221,41 @@ def test_the_seed_alone_fixes_the_trained_weights(codec_bundle, tmp_path):
     assert all(torch.equal(first[k], second[k]) for k in first)
 
 
+def test_the_new_recipe_options_reach_the_baseline_training(codec_bundle, tmp_path):
+    from safetensors.torch import load_file
+
+    def train(name: str, **options) -> tuple[dict, dict]:
+        path = run_baseline_training(BaselineJob(
+            kind="autoregressive", out=tmp_path / name, codec_from=codec_bundle, progress=False,
+            synthetic_recordings=2, autoregressive=ARConfig(d_model=16, hidden=32, n_heads=2),
+            train=BaselineTrainConfig(seed=0, epochs=1, batch_size=32, max_batches_per_epoch=3, **options)))
+        return read_manifest(path), load_file(path / "weights.safetensors")
+
+    plain, plain_weights = train("plain")
+    copied, _ = train("copied", augment_copies=1)
+    assert copied["metrics"]["train_windows"] == 2 * plain["metrics"]["train_windows"]  # a rotated copy of each
+    request, _ = train("request", train_context="request", augment_copies=1, ema_decay=0.9)
+    recorded = request["train_config"].items()
+    assert {"train_context": "request", "augment_copies": 1, "ema_decay": 0.9}.items() <= recorded
+    _, ema_weights = train("ema", ema_decay=0.9)
+    assert any(not torch.equal(plain_weights[k], ema_weights[k]) for k in plain_weights)  # the average is saved
+
+
+def test_the_cli_refuses_a_bad_recipe_option_before_training(codec_bundle, tmp_path, capsys):
+    from model.cli.main import main
+
+    base = ["train-baseline", "--kind", "autoregressive", "--codec-from", str(codec_bundle), "--quiet",
+            "--out", str(tmp_path / "ar")]
+    assert main(base + ["--ema-decay", "1.5"]) == 2
+    assert "ema_decay" in capsys.readouterr().err
+    assert main(base + ["--augment-copies", "-1"]) == 2
+    assert "augment_copies" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as usage:  # argparse's choices: a usage error
+        main(base + ["--train-context", "everyone"])
+    assert usage.value.code == 2 and "--train-context" in capsys.readouterr().err
+    assert not (tmp_path / "ar").exists()
+
+
 def test_diffusion_bc_guides_by_its_own_plan_and_gain(dbc, codec_bundle):
     import dataclasses
 
