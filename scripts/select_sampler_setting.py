@@ -66,8 +66,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--num-samples", type=int, default=20)
     p.add_argument("--ddim-steps", type=int, default=5, help="DDIM steps (0: the bundle's own sampler)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--out-dir", default=str(RESULTS / "noise_scale"))
+    p.add_argument("--out-dir", default=None, help="where <setting>.json/.md go (default: scripts/results/<setting>)")
     args = p.parse_args(argv)
+    if args.out_dir is None:  # each setting's own folder: a guidance run must not land among the noise scale's files
+        args.out_dir = str(RESULTS / args.setting)
     if args.values is None:
         args.values = DEFAULT_VALUES[args.setting]
     if args.setting == "noise_scale" and any(not v > 0 for v in args.values):
