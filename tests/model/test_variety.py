@@ -1,0 +1,118 @@
+"""Variety fine-tuning (model.diffusion.variety) on the tiny real model and synthetic walkers."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from model.codec.chunking import decode_tokens, start_frame
+from model.config import DataConfig
+from model.data.synthetic import synthetic_recordings
+from model.diffusion.bits import bit2int
+from model.diffusion.history import window_features
+from model.diffusion.sampler import SampleNoise, reverse_sample
+from model.diffusion.train import window_tokens
+from model.diffusion.variety import (
+    OBJECTIVES,
+    VarietyPlan,
+    _Batch,
+    _loss,
+    chain_states,
+    expected_points,
+    finetune_variety,
+    winners,
+)
+from model.train import policy_windows
+
+DC = DataConfig()
+PLAN = VarietyPlan(epochs=1, samples=6, batch_size=8, max_batches=4, ddim_steps=3, lr=3e-3, val_windows=40)
+
+
+@pytest.fixture(scope="module")
+def windows():
+    train = policy_windows(synthetic_recordings(6, n_recordings=2), DC, "request")
+    val = policy_windows(synthetic_recordings(7, n_recordings=1), dataclasses.replace(DC, future_steps=12),
+                         "request")
+    return train, val
+
+
+def _some(train, n=12):
+    idx = np.nonzero(train.future_len >= 12)[0][:n]
+    return idx, torch.as_tensor(window_features(train.select(idx), DC), dtype=torch.float32)
+
+
+def test_the_chain_and_its_straight_through_points_are_what_serving_computes(tiny_forecaster, windows):
+    """Same start noise: the chain's bits are reverse_sample's (DDIM, unguided), its points the served decode."""
+    policy, table, geo = tiny_forecaster.policy, tiny_forecaster.table, tiny_forecaster.geo
+    idx, feats = _some(windows[0])
+    history = windows[0].history[idx]
+    init = torch.randn((len(idx), 3, policy.cfg.n_bits), generator=torch.Generator().manual_seed(0))
+    zeros = torch.zeros(policy.schedule.steps, *init.shape)
+    with torch.no_grad():
+        cond = policy.encode_history(feats)
+        served = reverse_sample(policy, cond, SampleNoise(init, zeros, zeros), ddim_steps=3)
+        ks, states, bits = chain_states(policy, cond, init, 3)
+        points = expected_points(policy, cond, states[-1], ks[-1], torch.as_tensor(table, dtype=torch.float32),
+                                 start_frame(history, geo), geo, straight_through=True)
+    assert ks == [9, 4, 0] and len(states) == 3 and torch.equal(states[0], init)
+    torch.testing.assert_close(bits, served)
+    np.testing.assert_allclose(points.numpy(), decode_tokens(history, bit2int(served).numpy(), table, geo),
+                               atol=1e-4)
+
+
+def test_the_winner_is_the_draw_of_least_ade_plus_weighted_fde():
+    future = np.zeros((1, 2, 2))
+    # draw 0: ADE 2, FDE 3; draw 1: ADE 2.5, FDE 2
+    draws = np.array([[[1.0, 0.0], [3.0, 0.0]], [[0.0, 3.0], [0.0, 2.0]]])
+    assert winners(draws, future, 0.0).tolist() == [0]
+    assert winners(draws, future, 1.0).tolist() == [1]
+
+
+@pytest.mark.parametrize("objective", OBJECTIVES)
+def test_each_objective_lowers_its_loss_on_the_batch_it_trains(tiny_forecaster, windows, objective):
+    """Twenty steps on one fixed batch and fixed noise: the gradient of every objective points downhill."""
+    policy, table, geo = copy.deepcopy(tiny_forecaster.policy), tiny_forecaster.table, tiny_forecaster.geo
+    train = windows[0]
+    idx, feats = _some(train, 16)
+    tokens, _ = window_tokens(train.select(idx), table, geo, policy.cfg.max_tokens, 1)
+    plan = dataclasses.replace(PLAN, objective=objective)
+    init = torch.randn((len(idx) * plan.samples, 3, policy.cfg.n_bits), generator=torch.Generator().manual_seed(1))
+    batch = _Batch(feats, train.history[idx], torch.as_tensor(train.future[idx, :12], dtype=torch.float32),
+                   torch.as_tensor(tokens[:, :3]), init)
+    table_t = torch.as_tensor(table, dtype=torch.float32)
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    policy.train()
+    before = float(_loss(policy, batch, table, table_t, geo, plan).detach())
+    for _ in range(20):
+        loss = _loss(policy, batch, table, table_t, geo, plan)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(_loss(policy, batch, table, table_t, geo, plan).detach()) < before
+
+
+def test_fine_tuning_keeps_the_best_val_epoch_and_holds_its_weights(tiny_forecaster, windows):
+    train, val = windows
+    policy, table, geo = copy.deepcopy(tiny_forecaster.policy), tiny_forecaster.table, tiny_forecaster.geo
+    plan = dataclasses.replace(PLAN, epochs=2)
+    out = finetune_variety(policy, train, val, table, geo, plan, DC, progress=False)
+    log = out["variety_history"]
+    assert [r["epoch"] for r in log] == [0, 1, 2] and all(r["seconds"] > 0 for r in log[1:])
+    kept = min(log, key=lambda r: r["val_min_ade"] + r["val_min_fde"])
+    assert out["variety_best_epoch"] == kept["epoch"] and out["variety_val_min_ade"] == kept["val_min_ade"]
+    # Scored again with no training, the policy gives the kept epoch's numbers: it holds that epoch's weights.
+    again = finetune_variety(policy, train, val, table, geo, dataclasses.replace(plan, epochs=0), DC, progress=False)
+    assert again["variety_val_min_ade"] == pytest.approx(kept["val_min_ade"])
+    changed = any(not torch.equal(a, b) for a, b in zip(policy.state_dict().values(),
+                                                        tiny_forecaster.policy.state_dict().values()))
+    assert changed == (kept["epoch"] > 0)
+
+
+@pytest.mark.parametrize("change", [{"objective": "nope"}, {"lr": 0.0}, {"samples": 0}, {"fde_weight": -1.0}])
+def test_the_plan_refuses_bad_values(change):
+    with pytest.raises(ValueError):
+        VarietyPlan(**change)
