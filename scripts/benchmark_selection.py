@@ -20,6 +20,10 @@ about linearly in M.
 
 Writes ``scripts/results/selection.json``, ``selection.md`` and ``selection_minfde.png`` (``selection_24.*``
 for ``--future-steps 24``).
+
+``--union-folds DIR`` scores an ensemble: each agent's pool is the first half of the ``--folds`` pool and the
+first half of a pool drawn the same way by the checkpoint of ``DIR/<scene>`` (at ``--union-noise-scale``),
+e.g. our policy and the autoregressive baseline on the same codec.
 """
 
 from __future__ import annotations
@@ -119,6 +123,8 @@ def main() -> int:
     parser.add_argument("--methods", nargs="+", choices=METHODS[1:], default=list(METHODS[1:]),
                         help="selections scored beside i.i.d.")
     parser.add_argument("--pool-cache", default="", help="folder that keeps drawn pools for later runs (\"\": none)")
+    parser.add_argument("--union-folds", default="", help="a second fold set: half of each pool is its draws")
+    parser.add_argument("--union-noise-scale", type=float, default=1.0, help="the second fold set's start-noise std")
     args = parser.parse_args()
     if max(args.draws) > args.pool or min(args.draws) < K:
         parser.error(f"--draws must lie in [{K}, --pool]")
@@ -129,6 +135,8 @@ def main() -> int:
     cells: dict[str, dict] = {}
     hashes = {s: json.loads((Path(args.folds) / s / "manifest.json").read_text())["bundle_sha256"][:16]
               for s in args.scenes}
+    union_hashes = {s: json.loads((Path(args.union_folds) / s / "manifest.json").read_text())["bundle_sha256"][:16]
+                    for s in args.scenes} if args.union_folds else {}
     scored = ("i.i.d.", *args.methods)
     for scene in args.scenes:
         fc = load_forecaster(Path(args.folds) / scene)
@@ -136,6 +144,8 @@ def main() -> int:
         fc.inference = dataclasses.replace(fc.inference, final_tokens=args.final_tokens, noise_scale=args.noise_scale)
         for seed in args.seeds:
             truth, traj, feas = pools(fc, scene, hashes[scene], args, seed)
+            if args.union_folds:
+                truth, traj, feas = _union((truth, traj, feas), scene, union_hashes[scene], args, seed)
             for m in args.draws:
                 for method in scored:
                     if (method == "i.i.d.") != (m == K):  # at M = K every selection keeps all K
@@ -158,9 +168,13 @@ def main() -> int:
             rows.append({"method": method, "M": m, "per_scene": per_scene, "average": mean})
     commit = provenance.commit()
     meta = {"command": shlex.join(["python", *sys.argv]), "commit": commit, "bundles": hashes,
+            **({"union_bundles": union_hashes} if union_hashes else {}),
             "machine": f"{platform.machine()}, {args.threads} torch threads",
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seconds": round(time.time() - started)}
     stem = "selection" if args.future_steps == 12 else f"selection_{args.future_steps}"
+    union_line = [f"Each agent's pool: the first {args.pool // 2} samples of these folds' pool and the first "
+                  f"{args.pool // 2} of `{args.union_folds}`'s (start-noise scale {args.union_noise_scale:g}; "
+                  f"bundles {union_hashes}), drawn the same way."] if union_hashes else []
     (out / f"{stem}.json").write_text(json.dumps({**meta, "rows": rows, "cells": cells}, indent=1))
     lines = ["# minADE/minFDE@20 against M and the selection of the 20 (generated)", "",
              f"`{meta['command']}`  ",
@@ -168,7 +182,7 @@ def main() -> int:
              f"8→{args.future_steps}, the service path, at most {args.max_instants} evenly spaced test instants per "
              f"scene, a pool of {args.pool} i.i.d. samples per agent (DDIM-{args.ddim_steps}, last step "
              f"{args.final_tokens}, the fold's default guidance), mean over base seeds {args.seeds}. Rows with M > 20 "
-             "are selection from M samples.", "",
+             "are selection from M samples.", *union_line, "",
              "| selection | M | " + " | ".join(args.scenes) + " | average | multimodality | sample feasibility |",
              "|---|---|" + "---|" * (len(args.scenes) + 3)]
     for r in rows:
@@ -183,6 +197,21 @@ def main() -> int:
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
+
+
+def _union(first: tuple, scene: str, bundle: str, args: argparse.Namespace, seed: int) -> tuple:
+    """The first half of ``first``'s pool (truth, traj, feas) and of the ``--union-folds`` checkpoint's pool."""
+    fc = load_forecaster(Path(args.union_folds) / scene)
+    fc.ddim_steps = args.ddim_steps or None
+    fc.inference = dataclasses.replace(fc.inference, final_tokens=args.final_tokens,
+                                       noise_scale=args.union_noise_scale)
+    truth, traj, feas = pools(fc, scene, bundle, argparse.Namespace(**{**vars(args), "noise_scale":
+                                                                       args.union_noise_scale}), seed)
+    if not np.allclose(truth, first[0]):
+        raise RuntimeError(f"{scene}: the two fold sets' pools are not of the same instants")
+    half = args.pool // 2
+    feas = None if feas is None or first[2] is None else np.concatenate([first[2][:, :half], feas[:, :half]], 1)
+    return truth, np.concatenate([first[1][:, :half], traj[:, :half]], 1), feas
 
 
 def _figure(rows: list[dict], path: Path) -> str | None:
