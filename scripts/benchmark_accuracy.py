@@ -83,6 +83,8 @@ _NEW_D192 = _retrained_policy("folds_new", f"{_NEW_RECIPE} --d-model 192")
 # Deeper (capacity) and more strongly regularised (AdamW's decay, 500x the default) policies on the same codecs.
 _NEW_L4 = _retrained_policy("folds_new", f"{_NEW_RECIPE} --n-layers 4")
 _NEW_WD = _retrained_policy("folds_new", f"{_NEW_RECIPE} --weight-decay 0.05")
+# A fifth of the training histories truncated instead of half: the benchmark scores full histories only.
+_NEW_HD = _retrained_policy("folds_new", f"{_NEW_RECIPE} --history-dropout 0.2")
 _BASELINE = ("{py} -m model.cli.main train-baseline --kind {kind} --codec-from {root}/folds/{scene} "
              "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads {threads} --quiet")
 # The autoregressive baseline on the new recipe's codec, context, augmentation and EMA (epochs still chosen by
@@ -138,6 +140,8 @@ ROWS = (
     Row("new_d192", "new recipe, d_model 192 (full), DDIM-5", "folds_new_d192", 1.0, _NEW_D192, ddim_steps=5),
     Row("new_l4", "new recipe, 4 transformer blocks (full), DDIM-5", "folds_new_l4", 1.0, _NEW_L4, ddim_steps=5),
     Row("new_wd05", "new recipe, weight decay 0.05 (full), DDIM-5", "folds_new_wd05", 1.0, _NEW_WD, ddim_steps=5),
+    Row("new_hd02", "new recipe, history dropout 0.2 (full), DDIM-5, start noise x1.45", "folds_new_hd02", 1.0,
+        _NEW_HD, ddim_steps=5, noise_scale=1.45),
     Row("new_scale15", "new recipe + speed scaling x[1/1.5, 1.5] (full), DDIM-5", "folds_scale15", 1.0,
         _NEW_SCALE.replace("{scale}", "1.5"), ddim_steps=5),
     Row("new_scale20", "new recipe + speed scaling x[1/2, 2] (full), DDIM-5", "folds_scale20", 1.0,

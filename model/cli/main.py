@@ -42,6 +42,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-layers", type=int, default=pc.n_layers, help="transformer denoiser blocks")
     p.add_argument("--prediction", choices=("codes", "sample", "epsilon"), default=pc.prediction,
                    help="denoiser output: codes (code logits; measured best), sample (clean bits) or epsilon")
+    p.add_argument("--history-dropout", type=_share, default=pc.history_dropout,
+                   help="share of the policy's training windows whose history is truncated at random (down to "
+                   "min_history), so that it serves short tracks; the benchmark scores full histories")
     p.add_argument("--plain-vq", action="store_true", help="plain VQ-VAE without the top (context) level")
     p.add_argument("--future-steps", type=int, default=DataConfig().future_steps,
                    help="longest training future (steps)")
@@ -87,6 +90,14 @@ RECIPE_FIELDS = ("augment_copies", "augment_reflect", "augment_scale", "history_
                  "patience", "ema_decay", "lr_schedule", "lr_warmup_epochs", "weight_decay")
 
 
+def _share(text: str) -> float:
+    """argparse type: a number in [0, 1]."""
+    value = _non_negative_float(text)
+    if value > 1:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
 def _non_negative_float(text: str) -> float:
     """argparse type: a finite float >= 0, so a typo is a usage error, not a diverging run."""
     import math
@@ -113,7 +124,7 @@ def train_job(args: argparse.Namespace):
         data=dataclasses.replace(DataConfig(), future_steps=args.future_steps),
         codec=CodecConfig(hierarchical=not args.plain_vq),
         policy=PolicyConfig(denoiser=args.denoiser, d_model=args.d_model, n_layers=args.n_layers,
-                            prediction=args.prediction),
+                            prediction=args.prediction, history_dropout=args.history_dropout),
         train=TrainConfig(seed=args.seed, batch_size=args.batch_size, codec_epochs=args.codec_epochs,
                           policy_epochs=args.policy_epochs, max_batches_per_epoch=args.max_batches,
                           encode_beam=args.beam, val_stride=args.val_stride,

@@ -169,3 +169,24 @@ def test_learning_rate_schedule():
     assert lr_factor(9, 10, "constant", 0) == 1.0
     with pytest.raises(ValueError):
         lr_factor(3, 10, "step", 0)
+
+
+def test_history_dropout_is_the_share_of_truncated_training_histories_and_the_cli_sets_it(tmp_path, capsys):
+    from model.cli.main import build_parser, train_job
+    from model.diffusion.history import random_truncation
+
+    feats = np.ones((20000, 8, 13))
+    obs, min_history = 8, 2
+    cut_share = (obs - min_history) / (obs - min_history + 1)  # a cut history keeps all 8 points 1 time in 7
+    for share in (0.0, 0.2, 0.5):
+        out = random_truncation(feats, np.random.default_rng(0), share, min_history)
+        truncated = (out[:, 0, -1] == 0).mean()  # the first step's validity flag is cleared
+        assert truncated == pytest.approx(share * cut_share, abs=0.01)
+        assert (out[:, -min_history:, -1] == 1).all()  # the last min_history points are always kept
+    argv = ["train", "--out", str(tmp_path / "b"), "--history-dropout", "0.2"]
+    args = build_parser().parse_args(argv)
+    args.argv = argv
+    assert train_job(args).policy.history_dropout == 0.2
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["train", "--out", str(tmp_path / "b"), "--history-dropout", "1.5"])
+    assert exit_info.value.code == 2 and "must be in [0, 1]" in capsys.readouterr().err
