@@ -133,15 +133,11 @@ def main() -> int:
     torch.set_num_threads(args.threads)
     started = time.time()
     cells: dict[str, dict] = {}
-    hashes = {s: json.loads((Path(args.folds) / s / "manifest.json").read_text())["bundle_sha256"][:16]
-              for s in args.scenes}
-    union_hashes = {s: json.loads((Path(args.union_folds) / s / "manifest.json").read_text())["bundle_sha256"][:16]
-                    for s in args.scenes} if args.union_folds else {}
+    hashes = _bundle_hashes(args.folds, args.scenes)
+    union_hashes = _bundle_hashes(args.union_folds, args.scenes) if args.union_folds else {}
     scored = ("i.i.d.", *args.methods)
     for scene in args.scenes:
-        fc = load_forecaster(Path(args.folds) / scene)
-        fc.ddim_steps = args.ddim_steps or None  # pools() draws only when its cache misses
-        fc.inference = dataclasses.replace(fc.inference, final_tokens=args.final_tokens, noise_scale=args.noise_scale)
+        fc = _pool_forecaster(args.folds, scene, args, args.noise_scale)
         for seed in args.seeds:
             truth, traj, feas = pools(fc, scene, hashes[scene], args, seed)
             if args.union_folds:
@@ -199,12 +195,22 @@ def main() -> int:
     return 0
 
 
+def _bundle_hashes(folds: str, scenes: list[str]) -> dict[str, str]:
+    """Each scene's fold bundle hash (first 16 hex digits), as the results and the pool cache name them."""
+    return {s: json.loads((Path(folds) / s / "manifest.json").read_text())["bundle_sha256"][:16] for s in scenes}
+
+
+def _pool_forecaster(folds: str, scene: str, args: argparse.Namespace, noise_scale: float):
+    """The fold's Forecaster with the sampler the pools are drawn with (pools() draws only when its cache misses)."""
+    fc = load_forecaster(Path(folds) / scene)
+    fc.ddim_steps = args.ddim_steps or None
+    fc.inference = dataclasses.replace(fc.inference, final_tokens=args.final_tokens, noise_scale=noise_scale)
+    return fc
+
+
 def _union(first: tuple, scene: str, bundle: str, args: argparse.Namespace, seed: int) -> tuple:
     """The first half of ``first``'s pool (truth, traj, feas) and of the ``--union-folds`` checkpoint's pool."""
-    fc = load_forecaster(Path(args.union_folds) / scene)
-    fc.ddim_steps = args.ddim_steps or None
-    fc.inference = dataclasses.replace(fc.inference, final_tokens=args.final_tokens,
-                                       noise_scale=args.union_noise_scale)
+    fc = _pool_forecaster(args.union_folds, scene, args, args.union_noise_scale)
     truth, traj, feas = pools(fc, scene, bundle, argparse.Namespace(**{**vars(args), "noise_scale":
                                                                        args.union_noise_scale}), seed)
     if not np.allclose(truth, first[0]):

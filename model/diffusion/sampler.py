@@ -124,6 +124,11 @@ class GuidancePlan:
         return self.last_steps == 0 or k < self.last_steps
 
 
+def ddim_visits(schedule_steps: int, ddim_steps: int) -> list[int]:
+    """The reverse steps k, noisiest first, that DDIM with ``ddim_steps`` steps visits of a K-step schedule."""
+    return torch.linspace(schedule_steps - 1, 0, ddim_steps).round().long().unique_consecutive().tolist()
+
+
 @torch.no_grad()
 def reverse_sample(model: Denoising, cond: torch.Tensor, noise: SampleNoise, scale: torch.Tensor | None = None,
                    guidance: GuidanceHook | None = None, guided_rows: torch.Tensor | None = None,
@@ -142,7 +147,7 @@ def reverse_sample(model: Denoising, cond: torch.Tensor, noise: SampleNoise, sca
     if ddim_steps is not None:
         if not 1 <= ddim_steps <= sched.steps:
             raise ValueError(f"ddim_steps must be in [1, {sched.steps}], got {ddim_steps}")
-        k_seq = torch.linspace(sched.steps - 1, 0, ddim_steps).round().long().unique_consecutive().tolist()
+        k_seq = ddim_visits(sched.steps, ddim_steps)
     a = noise.init.clone()
     for i, k in enumerate(k_seq):
         k_b = torch.full((a.shape[0],), k, dtype=torch.long)

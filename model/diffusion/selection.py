@@ -40,15 +40,19 @@ class ValSet:
 
 @torch.no_grad()
 def val_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: ChunkGeometry, num_samples: int,
-                seed: int) -> tuple[float, float]:
-    """minADE@K and minFDE@K (m) of unguided DDPM samples on ``val``, on fixed noise (comparable across epochs)."""
+                seed: int, ddim_steps: int | None = None, noise_scale: float = 1.0) -> tuple[float, float]:
+    """minADE@K and minFDE@K (m) of unguided samples on ``val``, on fixed noise (comparable across epochs).
+
+    The sampler: DDPM over all steps (None), or DDIM with ``ddim_steps``, from start noise of std ``noise_scale``.
+    """
     policy.eval()
     n, steps = len(val.future), val.future.shape[1]
     tau = steps // geo.chunk_steps
     gen = torch.Generator().manual_seed(seed)
     cond = policy.encode_history(torch.as_tensor(val.feats, dtype=torch.float32))
     noise = SampleNoise.draw(gen, n * num_samples, tau, policy.cfg.n_bits, policy.cfg.diffusion_steps)
-    bits = reverse_sample(policy, cond.repeat_interleave(num_samples, 0), noise)
+    bits = reverse_sample(policy, cond.repeat_interleave(num_samples, 0), noise.with_start_scale(noise_scale),
+                          ddim_steps=ddim_steps)
     tokens = bit2int(bits).numpy()
     traj = decode_tokens(np.repeat(val.history, num_samples, 0), tokens, table, geo)
     return min_ade_fde(traj.reshape(n, num_samples, steps, 2), val.future)

@@ -34,10 +34,9 @@ from model.data.windows import Windows
 from model.diffusion.bits import bit2int, int2bit
 from model.diffusion.history import random_truncation, window_features
 from model.diffusion.policy import ActionPolicy, require_code_logits
-from model.diffusion.sampler import SampleNoise, reverse_sample
-from model.diffusion.selection import ValSet
+from model.diffusion.sampler import ddim_visits
+from model.diffusion.selection import ValSet, val_min_ade
 from model.diffusion.train import window_tokens
-from model.metrics import min_ade_fde
 
 VARIETY_STREAM = 17  # the fine-tune's own random stream (window order, truncation), next to the seed
 OBJECTIVES = ("chain", "winner_codes", "winner_points")
@@ -71,11 +70,6 @@ class VarietyPlan:
             raise ValueError("lr must be > 0 and fde_weight, ddpm_weight, last_states >= 0")
 
 
-def ddim_ks(schedule_steps: int, ddim_steps: int) -> list[int]:
-    """The reverse steps DDIM visits (``reverse_sample``'s own rule)."""
-    return torch.linspace(schedule_steps - 1, 0, ddim_steps).round().long().unique_consecutive().tolist()
-
-
 def chain_states(policy: ActionPolicy, cond: torch.Tensor, init: torch.Tensor,
                  ddim_steps: int) -> tuple[list[int], list[torch.Tensor], torch.Tensor]:
     """The served DDIM chain from start noise ``init (B, tau, n_bits)`` given encodings ``cond (B, d)``.
@@ -84,7 +78,7 @@ def chain_states(policy: ActionPolicy, cond: torch.Tensor, init: torch.Tensor,
     final bits ``(B, tau, n_bits)``: ``reverse_sample``'s output for this noise (unguided, threshold tokens).
     Differentiable when called with gradients on.
     """
-    sched, ks = policy.schedule, ddim_ks(policy.schedule.steps, ddim_steps)
+    sched, ks = policy.schedule, ddim_visits(policy.schedule.steps, ddim_steps)
     a, states = init, []
     for i, k in enumerate(ks):
         states.append(a)
@@ -120,21 +114,6 @@ def winners(points: np.ndarray, future: np.ndarray, fde_weight: float) -> np.nda
     """Per window, the draw nearest the truth (least ADE + fde_weight * FDE); (B*K, T, 2), (B, T, 2) -> (B,)."""
     err = point_errors(torch.as_tensor(points), torch.as_tensor(future)).numpy()
     return (err.mean(-1) + fde_weight * err[..., -1]).argmin(1)
-
-
-@torch.no_grad()
-def ddim_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: ChunkGeometry,
-                 plan: VarietyPlan) -> tuple[float, float]:
-    """minADE/minFDE@K (m) of unguided served draws on ``val``, on fixed noise: the fine-tune's val metric."""
-    policy.eval()
-    n, k = len(val.future), plan.samples
-    tau = val.future.shape[1] // geo.chunk_steps
-    noise = SampleNoise.draw(torch.Generator().manual_seed(plan.seed), n * k, tau, policy.cfg.n_bits,
-                             policy.cfg.diffusion_steps).with_start_scale(plan.noise_scale)
-    cond = policy.encode_history(torch.as_tensor(val.feats, dtype=torch.float32))
-    bits = reverse_sample(policy, cond.repeat_interleave(k, 0), noise, ddim_steps=plan.ddim_steps)
-    traj = decode_tokens(np.repeat(val.history, k, 0), bit2int(bits).numpy(), table, geo)
-    return min_ade_fde(traj.reshape(n, k, -1, 2), val.future)
 
 
 @dataclass(frozen=True)
@@ -201,7 +180,10 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
     short_idx = np.nonzero(train.future_len >= n_short * c)[0]
     long_idx = np.nonzero(train.future_len >= n_long * c)[0]
     opt = torch.optim.AdamW(policy.parameters(), lr=plan.lr, weight_decay=0.0)
-    ade, fde = ddim_min_ade(policy, vs, table, geo, plan)
+    def validate() -> tuple[float, float]:  # the served sampler, unguided, on fixed noise
+        return val_min_ade(policy, vs, table, geo, plan.samples, plan.seed, plan.ddim_steps, plan.noise_scale)
+
+    ade, fde = validate()
     log = [{"epoch": 0, "val_min_ade": ade, "val_min_fde": fde}]
     best_state = copy.deepcopy(policy.state_dict())
     for epoch in range(1, plan.epochs + 1):
@@ -226,7 +208,7 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
             opt.step()
             losses.append(float(loss.detach()))
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
-        ade, fde = ddim_min_ade(policy, vs, table, geo, plan)
+        ade, fde = validate()
         log.append({"epoch": epoch, "loss": float(np.mean(losses)), "val_min_ade": ade, "val_min_fde": fde,
                     "seconds": round(time.time() - t0, 1)})
         if ade + fde < min(r["val_min_ade"] + r["val_min_fde"] for r in log[:-1]):
