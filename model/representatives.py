@@ -20,6 +20,11 @@ Methods (every one deterministic: the same drawn samples, so the same seed, give
   distance between two samples their average displacement (what minADE scores): greedy build (add the
   sample that lowers that mean most), then the k-medoids rounds. If the model's samples are distributed
   like the truth, this K minimises the expected minADE of the forecast.
+- "greedy-ade-fde": the K that minimise the sum of the M samples' mean ADE to their nearest chosen one and
+  their mean FDE to their nearest chosen one, each nearest taken on its own, as minADE and minFDE are
+  scored. A greedy build on that sum (a facility-location objective, so the greedy build is within
+  1 - 1/e of its best); no k-medoids rounds, which would optimise one distance only. greedy-ade's K cover
+  the whole paths and leave the endpoints' spread to chance; this one covers both.
 
 Each has a "-feasible" variant that chooses among the samples the reachable sets call feasible: a sample
 the guidance could not bring into its reachable set is a poor one to return, and the plain methods'
@@ -32,7 +37,8 @@ import numpy as np
 import torch
 
 SELECTION = "k-medoids"  # the method's name in GET /v1/model
-METHODS = ("k-medoids", "k-means", "k-means-endpoint", "greedy-ade")  # how K are chosen from a set of samples
+# how K are chosen from a set of samples
+METHODS = ("k-medoids", "k-means", "k-means-endpoint", "greedy-ade", "greedy-ade-fde")
 FEASIBLE_SUFFIX = "-feasible"  # the same method on the samples the reachable sets call feasible
 SELECTIONS = METHODS + tuple(m + FEASIBLE_SUFFIX for m in METHODS)
 FEASIBLE = 0.5  # a sample counts as feasible at or above this reachability feasibility
@@ -51,10 +57,10 @@ def selection_method(selection: str) -> str:
 
 
 def _steps(traj: np.ndarray, method: str) -> torch.Tensor:
-    """What a method measures distance on, as (S, M, D) float64: greedy-ade the T positions (T, M, 2) (its
-    distance is the mean over them), k-means-endpoint the final one (1, M, 2), the rest the whole flattened
-    trajectory (1, M, 2T)."""
-    if method == "greedy-ade":
+    """What a method measures distance on, as (S, M, D) float64: greedy-ade(-fde) the T positions (T, M, 2)
+    (greedy-ade's distance is the mean over them), k-means-endpoint the final one (1, M, 2), the rest the
+    whole flattened trajectory (1, M, 2T)."""
+    if method in ("greedy-ade", "greedy-ade-fde"):
         x = traj.transpose(1, 0, 2)
     elif method == "k-means-endpoint":
         x = traj[None, :, -1]
@@ -69,9 +75,17 @@ def distances(traj: np.ndarray, method: str, to: np.ndarray | None = None) -> np
     Torch's kernel, not numpy's: it keeps to the process's torch threads (numpy's BLAS spins its own and
     stalls on a busy machine), in the direct form, not the Gram matrix, so equal samples are at exactly 0.
     """
+    ade, fde = _step_distances(traj, method, to)
+    return ade if fde is None else ade + fde
+
+
+def _step_distances(traj: np.ndarray, method: str,
+                    to: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """The mean over a method's steps of the distances (M, N), and for greedy-ade-fde also the final step's."""
     x = _steps(traj, method)
     y = x if to is None else x[:, torch.from_numpy(np.asarray(to))]
-    return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist").mean(0).numpy()
+    per_step = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
+    return per_step.mean(0).numpy(), per_step[-1].numpy() if method == "greedy-ade-fde" else None
 
 
 def _greedy_build(dist: np.ndarray, k: int) -> np.ndarray:
@@ -84,6 +98,22 @@ def _greedy_build(dist: np.ndarray, k: int) -> np.ndarray:
         nxt = int(np.argmax(gain))
         chosen.append(nxt)
         nearest = np.minimum(nearest, dist[nxt])
+    return np.asarray(chosen)
+
+
+def _greedy_two_build(ade: np.ndarray, fde: np.ndarray, k: int) -> np.ndarray:
+    """k indices: each the sample that lowers (total ADE to the nearest chosen) + (total FDE to the nearest
+    chosen, a nearest of its own) most; ade, fde (M, M)."""
+    chosen: list[int] = []
+    near_ade = np.full(ade.shape[1], np.inf)
+    near_fde = np.full(fde.shape[1], np.inf)
+    for _ in range(k):
+        cost = np.minimum(near_ade[None], ade).sum(1) + np.minimum(near_fde[None], fde).sum(1)  # (M,) after adding
+        cost[chosen] = np.inf
+        nxt = int(np.argmin(cost))
+        chosen.append(nxt)
+        near_ade = np.minimum(near_ade, ade[nxt])
+        near_fde = np.minimum(near_fde, fde[nxt])
     return np.asarray(chosen)
 
 
@@ -158,6 +188,10 @@ def _chosen(traj: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarr
     if method == "greedy-ade":
         dist = distances(traj, method)
         return _k_medoids(dist, _greedy_build(dist, k))
+    if method == "greedy-ade-fde":
+        ade, fde = _step_distances(traj, method)
+        chosen = _greedy_two_build(ade, fde, k)
+        return chosen, (ade + fde)[:, chosen].argmin(1)
     return _k_means(_steps(traj, method)[0].numpy(), k)
 
 

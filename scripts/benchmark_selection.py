@@ -50,7 +50,13 @@ from model.representatives import SELECTIONS, representatives
 
 RESULTS = Path(__file__).resolve().parent / "results"
 K = 20
+VAL_NOTE = " (each fold on its own val split: the val parts of the scenes it trained on)"
 FINAL_TAG = {"threshold": "", "sample": "_fs"}  # in a pool's cache name: how its last step made the tokens
+
+
+def _split_tag(split: str) -> str:
+    """A pool's cache-name part for its split ("" for test, so older pools stay valid)."""
+    return "" if split == "test" else f"_{split}"
 
 
 def _scale_tag(noise_scale: float) -> str:
@@ -74,7 +80,8 @@ def pools(fc, scene: str, bundle: str, args: argparse.Namespace, seed: int):
     cache = None
     if args.pool_cache:
         cache = Path(args.pool_cache) / (f"{scene}_{bundle}_p{args.pool}_i{args.max_instants}_t{args.future_steps}"
-                                         f"_d{args.ddim_steps}{FINAL_TAG[args.final_tokens]}{_scale_tag(args.noise_scale)}_s{seed}.npz")
+                                         f"_d{args.ddim_steps}{FINAL_TAG[args.final_tokens]}{_scale_tag(args.noise_scale)}"
+                                         f"{_split_tag(args.split)}_s{seed}.npz")
         if cache.is_file():
             got = np.load(cache)
             return got["truth"], got["traj"], got["feas"] if "feas" in got else None
@@ -89,7 +96,7 @@ def pools(fc, scene: str, bundle: str, args: argparse.Namespace, seed: int):
 
 def _draw_pools(fc, scene: str, args: argparse.Namespace, seed: int):
     spec = EvalSpec(future_steps=args.future_steps, num_samples=args.pool, seed=seed, max_instants=args.max_instants,
-                    batch_agents=max(1, 256 * K // args.pool))
+                    batch_agents=max(1, 256 * K // args.pool), split=args.split)
     w, samples, feas = forecast_instants(fc, scene_instants(fc, args.data_dir, scene, spec), spec, progress=True)
     return w.future[:, :args.future_steps], samples, feas
 
@@ -112,6 +119,8 @@ def main() -> int:
     parser.add_argument("--draws", type=int, nargs="+", default=[20, 50, 100, 200, 500, 1000])
     parser.add_argument("--max-instants", type=int, default=100, help="evenly spaced test instants per scene")
     parser.add_argument("--future-steps", type=int, default=12)
+    parser.add_argument("--split", choices=("test", "val"), default="test",
+                        help="the split scored: test (the benchmark) or val (to choose a selection's setting)")
     parser.add_argument("--ddim-steps", type=int, default=5, help="0: the checkpoint's sampler")
     parser.add_argument("--final-tokens", choices=FINAL_TOKENS, default="threshold",
                         help="the sampler's last step (InferenceConfig.final_tokens), for every fold")
@@ -175,8 +184,9 @@ def main() -> int:
     lines = ["# minADE/minFDE@20 against M and the selection of the 20 (generated)", "",
              f"`{meta['command']}`  ",
              f"Commit {commit}, {meta['machine']}, {meta['date']}, {meta['seconds']} s. Fold bundles {hashes}. "
-             f"8→{args.future_steps}, the service path, at most {args.max_instants} evenly spaced test instants per "
-             f"scene, a pool of {args.pool} i.i.d. samples per agent (DDIM-{args.ddim_steps}, last step "
+             f"8→{args.future_steps}, the service path, at most {args.max_instants} evenly spaced {args.split} "
+             f"instants per scene{VAL_NOTE if args.split == 'val' else ''}, a pool of {args.pool} i.i.d. samples "
+             f"per agent (DDIM-{args.ddim_steps}, last step "
              f"{args.final_tokens}, the fold's default guidance), mean over base seeds {args.seeds}. Rows with M > 20 "
              "are selection from M samples.", *union_line, "",
              "| selection | M | " + " | ".join(args.scenes) + " | average | multimodality | sample feasibility |",

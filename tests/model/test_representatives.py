@@ -70,6 +70,25 @@ def test_greedy_ade_beats_the_first_k_and_the_farthest_points_on_its_objective()
     assert greedy < _expected_min_ade(traj, representatives(traj, 20, "k-medoids")[0])
 
 
+def _expected_min_ade_fde(traj, idx):
+    """The mean over the samples (as if each were the truth) of the chosen ones' best ADE and best FDE."""
+    d = np.linalg.norm(traj[:, None] - traj[None, idx], axis=-1)  # (M, K, T)
+    return d.mean(-1).min(1).mean(), d[..., -1].min(1).mean()
+
+
+def test_greedy_ade_fde_lowers_the_sum_of_both_objectives_below_greedy_ade():
+    rng = np.random.default_rng(4)
+    # walks that fan out in heading and speed and bend at random: paths alike early, endpoints spread wide
+    heading = rng.normal(0, 0.4, (200, 1)) + rng.normal(0, 0.03, (200, 1)) * np.arange(1, 13)[None]
+    speed = rng.uniform(0.2, 0.6, (200, 1, 1))
+    traj = np.cumsum(speed * np.stack([np.cos(heading), np.sin(heading)], -1), axis=1)  # (200, 12, 2)
+    ade_only = _expected_min_ade_fde(traj, representatives(traj, 20, "greedy-ade")[0])
+    both = _expected_min_ade_fde(traj, representatives(traj, 20, "greedy-ade-fde")[0])
+    first = _expected_min_ade_fde(traj, np.arange(20))
+    assert sum(both) < sum(ade_only) and both[1] < ade_only[1]
+    assert both[0] < first[0] and both[1] < first[1]
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_feasible_variant_returns_only_feasible_samples_and_weighs_all(method):
     traj = _two_modes(30, 10)
