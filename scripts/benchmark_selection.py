@@ -9,7 +9,9 @@ every selection method is scored on the same samples without drawing again:
 - each selection of ``model.representatives`` (``k-medoids``, ``k-means``, ``k-means-endpoint``,
   ``greedy-ade``) on the M: what ``draw = M`` returns with that ``selection`` in the bundle;
 - the same ``-feasible``: on the M samples the reachable sets call feasible (feasibility >= 0.5), when
-  at least 20 are; else on all M.
+  at least 20 are; else on all M;
+- ``oracle`` (only when ``--methods`` names it): minADE and minFDE over all M, found with the truth. It is
+  not a forecast; it says how close the pool itself comes, the floor under every choice of 20 from it.
 
 The selection never sees the ground truth. Checkpoints: one per scene (``--folds DIR``: leave-one-scene-out,
 so the scene is unseen). The latency of each M is measured by ``scripts/benchmark_draw.py``; compute grows
@@ -69,7 +71,8 @@ def choose(method: str, traj: np.ndarray, feas: np.ndarray | None) -> np.ndarray
     return np.arange(K) if method == "i.i.d." else representatives(traj, K, method, feas)[0]
 
 
-METHODS = ("i.i.d.", *SELECTIONS)
+ORACLE = "oracle"  # not a forecast: the best of all M, found with the truth (how far the pool reaches)
+METHODS = ("i.i.d.", *SELECTIONS, ORACLE)
 
 
 def pools(fc, scene: str, bundle: str, args: argparse.Namespace, seed: int):
@@ -102,6 +105,10 @@ def _draw_pools(fc, scene: str, args: argparse.Namespace, seed: int):
 
 
 def score(truth: np.ndarray, traj: np.ndarray, feas: np.ndarray | None, method: str, m: int, seed: int) -> dict:
+    if method == ORACLE:  # minADE and minFDE over all M: the floor any choice of 20 from this pool sits above
+        ade, fde = min_ade_fde(traj[:, :m], truth)
+        return {"ade": ade, "fde": fde, "multimodality": multimodality(traj[:, :m], np.random.default_rng(seed)),
+                "sample_feasibility": None if feas is None else float(feas[:, :m].mean())}
     picks = np.stack([choose(method, t[:m], None if feas is None else feas[a, :m]) for a, t in enumerate(traj)])
     rows = np.arange(len(traj))[:, None]
     chosen = traj[rows, picks]
@@ -129,8 +136,8 @@ def main() -> int:
                         help="the sampler's start-noise std (InferenceConfig.noise_scale), for every fold")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out-dir", default=str(RESULTS))
-    parser.add_argument("--methods", nargs="+", choices=METHODS[1:], default=list(METHODS[1:]),
-                        help="selections scored beside i.i.d.")
+    parser.add_argument("--methods", nargs="+", choices=METHODS[1:], default=list(SELECTIONS),
+                        help=f"selections scored beside i.i.d. ({ORACLE!r}: the best of all M, which sees the truth)")
     parser.add_argument("--pool-cache", default="", help="folder that keeps drawn pools for later runs (\"\": none)")
     parser.add_argument("--union-folds", default="", help="a second fold set: half of each pool is its draws")
     parser.add_argument("--union-noise-scale", type=float, default=1.0, help="the second fold set's start-noise std")
