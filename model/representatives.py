@@ -88,32 +88,21 @@ def _step_distances(traj: np.ndarray, method: str,
     return per_step.mean(0).numpy(), per_step[-1].numpy() if method == "greedy-ade-fde" else None
 
 
-def _greedy_build(dist: np.ndarray, k: int) -> np.ndarray:
-    """k seed indices: each the sample that lowers the total distance to the nearest chosen one most."""
-    chosen = [int(np.argmin(dist.sum(1)))]
-    nearest = dist[chosen[0]].copy()
+def _greedy_build(dists: tuple[np.ndarray, ...], k: int) -> np.ndarray:
+    """k indices, each the sample that lowers the summed total distance to the nearest chosen one most.
+
+    dists: one (M, M) matrix per distance, each with its own nearest chosen one (greedy-ade passes its ADE,
+    greedy-ade-fde its ADE and FDE, as minADE and minFDE take their minima separately).
+    """
+    chosen = [int(np.argmin(sum(d.sum(1) for d in dists)))]
+    nearest = [d[chosen[0]].copy() for d in dists]
     for _ in range(k - 1):
-        gain = np.clip(nearest[None, :] - dist, 0.0, None).sum(1)  # (M,) what adding each candidate saves
+        # (M,) what adding each candidate saves, over every distance
+        gain = sum(np.clip(n[None, :] - d, 0.0, None).sum(1) for n, d in zip(nearest, dists))
         gain[chosen] = -1.0
         nxt = int(np.argmax(gain))
         chosen.append(nxt)
-        nearest = np.minimum(nearest, dist[nxt])
-    return np.asarray(chosen)
-
-
-def _greedy_two_build(ade: np.ndarray, fde: np.ndarray, k: int) -> np.ndarray:
-    """k indices: each the sample that lowers (total ADE to the nearest chosen) + (total FDE to the nearest
-    chosen, a nearest of its own) most; ade, fde (M, M)."""
-    chosen: list[int] = []
-    near_ade = np.full(ade.shape[1], np.inf)
-    near_fde = np.full(fde.shape[1], np.inf)
-    for _ in range(k):
-        cost = np.minimum(near_ade[None], ade).sum(1) + np.minimum(near_fde[None], fde).sum(1)  # (M,) after adding
-        cost[chosen] = np.inf
-        nxt = int(np.argmin(cost))
-        chosen.append(nxt)
-        near_ade = np.minimum(near_ade, ade[nxt])
-        near_fde = np.minimum(near_fde, fde[nxt])
+        nearest = [np.minimum(n, d[nxt]) for n, d in zip(nearest, dists)]
     return np.asarray(chosen)
 
 
@@ -187,10 +176,10 @@ def _chosen(traj: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarr
         return _k_medoids(dist, _farthest_points(dist, k))
     if method == "greedy-ade":
         dist = distances(traj, method)
-        return _k_medoids(dist, _greedy_build(dist, k))
+        return _k_medoids(dist, _greedy_build((dist,), k))
     if method == "greedy-ade-fde":
         ade, fde = _step_distances(traj, method)
-        chosen = _greedy_two_build(ade, fde, k)
+        chosen = _greedy_build((ade, fde), k)
         return chosen, (ade + fde)[:, chosen].argmin(1)
     return _k_means(_steps(traj, method)[0].numpy(), k)
 

@@ -87,10 +87,12 @@ _NEW_WD = _retrained_policy("folds_new", f"{_NEW_RECIPE} --weight-decay 0.05")
 _NEW_HD = _retrained_policy("folds_new", f"{_NEW_RECIPE} --history-dropout 0.2")
 _BASELINE = ("{py} -m model.cli.main train-baseline --kind {kind} --codec-from {root}/folds/{scene} "
              "--data-dir {data} --scene {scene} --out {fold} --epochs 8 --max-batches 300 --threads {threads} --quiet")
-# The autoregressive baseline on the new recipe's codec, context, augmentation and EMA (epochs still chosen by
-# the val loss: the baselines have no val-minADE selection).
-_AR_NEW = (_BASELINE.replace("{kind}", "autoregressive").replace("/folds/", "/folds_new/")
-           + " --train-context request --augment-copies 1 --ema-decay 0.995")
+# A baseline on the new recipe's codec, context, augmentation and EMA (epochs still chosen by the val loss:
+# the baselines have no val-minADE selection).
+_BASELINE_NEW = (_BASELINE.replace("/folds/", "/folds_new/")
+                 + " --train-context request --augment-copies 1 --ema-decay 0.995")
+_AR_NEW = _BASELINE_NEW.replace("{kind}", "autoregressive")
+_DBC_NEW = _BASELINE_NEW.replace("{kind}", "diffusion-bc")
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,8 @@ ROWS = (
     Row("ar", "Transformer-discrete (AR)", "folds_ar", 0.0, _BASELINE.replace("{kind}", "autoregressive"),
         curve=True),
     Row("ar_new", "Transformer-discrete (AR), new recipe (epoch by val loss)", "folds_ar_new", 0.0, _AR_NEW),
+    Row("dbc_new", "Diffusion-BC, new recipe (epoch by val loss)", "folds_dbc_new", 0.0, _DBC_NEW),
+    Row("dbc_new_g", "Diffusion-BC + guidance, new recipe (epoch by val loss)", "folds_dbc_new", 1.0, _DBC_NEW),
     Row("mlp", "ours, MLP denoiser", "folds_mlp", 1.0, _MLP),
     Row("ours_ng", "ours, no guidance", "folds", 0.0, _OURS, curve=True),
     Row("plainvq", "ours, plain VQ-VAE", "folds_plainvq", 1.0, _OURS + " --plain-vq"),
