@@ -66,13 +66,16 @@ def _scale_tag(noise_scale: float) -> str:
     return "" if noise_scale == 1.0 else f"_ns{noise_scale:g}"
 
 
-def choose(method: str, traj: np.ndarray, feas: np.ndarray | None) -> np.ndarray:
-    """Indices (K,) of the K samples ``method`` keeps out of one agent's M (M, T, 2)."""
-    return np.arange(K) if method == "i.i.d." else representatives(traj, K, method, feas)[0]
-
-
 ORACLE = "oracle"  # not a forecast: the best of all M, found with the truth (how far the pool reaches)
 METHODS = ("i.i.d.", *SELECTIONS, ORACLE)
+
+
+def choose(method: str, traj: np.ndarray, feas: np.ndarray | None) -> np.ndarray:
+    """Indices (K,) of the K samples ``method`` keeps out of one agent's M (M, T, 2); the oracle keeps all M,
+    so its minima are the floor any choice of 20 from this pool sits above."""
+    if method == ORACLE:
+        return np.arange(len(traj))
+    return np.arange(K) if method == "i.i.d." else representatives(traj, K, method, feas)[0]
 
 
 def pools(fc, scene: str, bundle: str, args: argparse.Namespace, seed: int):
@@ -105,10 +108,6 @@ def _draw_pools(fc, scene: str, args: argparse.Namespace, seed: int):
 
 
 def score(truth: np.ndarray, traj: np.ndarray, feas: np.ndarray | None, method: str, m: int, seed: int) -> dict:
-    if method == ORACLE:  # minADE and minFDE over all M: the floor any choice of 20 from this pool sits above
-        ade, fde = min_ade_fde(traj[:, :m], truth)
-        return {"ade": ade, "fde": fde, "multimodality": multimodality(traj[:, :m], np.random.default_rng(seed)),
-                "sample_feasibility": None if feas is None else float(feas[:, :m].mean())}
     picks = np.stack([choose(method, t[:m], None if feas is None else feas[a, :m]) for a, t in enumerate(traj)])
     rows = np.arange(len(traj))[:, None]
     chosen = traj[rows, picks]
