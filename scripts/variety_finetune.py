@@ -1,12 +1,13 @@
 """Variety fine-tuning of one fold's policy, scored on its val split after every epoch (never the test scene).
 
 Loads a leave-one-scene-out checkpoint, rebuilds its policy's training and validation windows from its own
-manifest (data config and recipe: context, augmented copies), fine-tunes the policy with
-``model.diffusion.variety.finetune_variety`` and records minADE/minFDE@K of unguided served draws (DDIM,
-threshold tokens) on val before and after each epoch. Nothing is written to the checkpoint.
+manifest (data config and recipe: context, augmented copies), fine-tunes the policy (or, with ``--trains
+shaper``, a start-noise shaper in front of the frozen policy) with ``model.diffusion.variety.finetune_variety``
+and records minADE/minFDE@K of unguided served draws (DDIM, threshold tokens) on val before and after each
+epoch. Nothing is written to the checkpoint.
 
     python scripts/variety_finetune.py --data-dir ../shared/data/eth_ucy --folds runs/folds_new --scene zara1 \
-        --objective winner_points --lr 1e-4 --epochs 2 [--name NAME] [--threads 1]
+        --objective winner_points --lr 1e-4 --epochs 2 [--trains shaper] [--name NAME] [--threads 1]
 
 Writes ``OUT/variety.json`` (one cell per --name; a rerun of a recorded name is skipped unless --force) and
 ``OUT/variety.md`` (every cell).
@@ -56,7 +57,8 @@ def main() -> int:
         plan = VarietyPlan(**{n: getattr(args, n) for n in PLAN_ARGS})
     except ValueError as err:
         parser.error(str(err))
-    name = args.name or f"{args.scene}-{plan.objective}-lr{plan.lr:g}-e{plan.epochs}"
+    trains = "" if plan.trains == "policy" else f"-{plan.trains}"
+    name = args.name or f"{args.scene}{trains}-{plan.objective}-lr{plan.lr:g}-e{plan.epochs}"
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     cache_path = out / "variety.json"

@@ -6,7 +6,7 @@ sampled forecasts on the validation windows is the benchmark's own metric (never
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -40,10 +40,12 @@ class ValSet:
 
 @torch.no_grad()
 def val_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: ChunkGeometry, num_samples: int,
-                seed: int, ddim_steps: int | None = None, noise_scale: float = 1.0) -> tuple[float, float]:
+                seed: int, ddim_steps: int | None = None, noise_scale: float = 1.0,
+                shaper: torch.nn.Module | None = None) -> tuple[float, float]:
     """minADE@K and minFDE@K (m) of unguided samples on ``val``, on fixed noise (comparable across epochs).
 
-    The sampler: DDPM over all steps (None), or DDIM with ``ddim_steps``, from start noise of std ``noise_scale``.
+    The sampler: DDPM over all steps (None), or DDIM with ``ddim_steps``, from start noise of std ``noise_scale``,
+    moved by ``shaper(encodings (B, d), start noise (B, tau, n_bits))`` when one is given.
     """
     policy.eval()
     n, steps = len(val.future), val.future.shape[1]
@@ -51,8 +53,11 @@ def val_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: Chunk
     gen = torch.Generator().manual_seed(seed)
     cond = policy.encode_history(torch.as_tensor(val.feats, dtype=torch.float32))
     noise = SampleNoise.draw(gen, n * num_samples, tau, policy.cfg.n_bits, policy.cfg.diffusion_steps)
-    bits = reverse_sample(policy, cond.repeat_interleave(num_samples, 0), noise.with_start_scale(noise_scale),
-                          ddim_steps=ddim_steps)
+    cond = cond.repeat_interleave(num_samples, 0)
+    noise = noise.with_start_scale(noise_scale)
+    if shaper is not None:
+        noise = replace(noise, init=shaper(cond, noise.init))
+    bits = reverse_sample(policy, cond, noise, ddim_steps=ddim_steps)
     tokens = bit2int(bits).numpy()
     traj = decode_tokens(np.repeat(val.history, num_samples, 0), tokens, table, geo)
     return min_ade_fde(traj.reshape(n, num_samples, steps, 2), val.future)

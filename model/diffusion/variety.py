@@ -13,8 +13,11 @@ scaled start noise, threshold tokens, the code table), unguided. Three objective
 - ``"winner_points"`` (IMLE in trajectory space): the same winner, but the loss is the error of its last
   state's expected chunks, chained to world points, against the truth.
 
-Measured on ETH/UCY it does not help (``scripts/variety_finetune.py``, results in
-``scripts/results/variety/``): no bundle is trained with it. It stays as a tested tool for that experiment.
+With ``trains="shaper"`` the policy stays frozen and the same objectives train a ``NoiseShaper`` in front of
+it instead (the start noise it is given is moved before the chain; gradients reach it through the chain).
+
+Measured on ETH/UCY neither helps (``scripts/variety_finetune.py``, results in ``scripts/results/variety/``): no
+bundle is trained with it. It stays as a tested tool for that experiment.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from model.config import DataConfig
 from model.data.windows import Windows
 from model.diffusion.bits import bit2int, int2bit
 from model.diffusion.history import random_truncation, window_features
+from model.diffusion.noise_shaper import NoiseShaper
 from model.diffusion.policy import ActionPolicy, require_code_logits
 from model.diffusion.sampler import ddim_visits
 from model.diffusion.selection import ValSet, val_min_ade
@@ -40,6 +44,7 @@ from model.diffusion.train import window_tokens
 
 VARIETY_STREAM = 17  # the fine-tune's own random stream (window order, truncation), next to the seed
 OBJECTIVES = ("chain", "winner_codes", "winner_points")
+TRAINS = ("policy", "shaper")  # what a fine-tune changes: the policy's weights, or a start-noise shaper before it
 
 
 @dataclass(frozen=True)
@@ -47,6 +52,8 @@ class VarietyPlan:
     """How ``finetune_variety`` trains; ``ddim_steps`` and ``noise_scale`` are the sampler it trains for."""
 
     objective: str = "winner_points"  # one of OBJECTIVES
+    trains: str = "policy"  # one of TRAINS
+    shaper_hidden: int = 256  # width of the shaper's hidden layers (trains="shaper")
     epochs: int = 2
     lr: float = 1e-4  # AdamW, constant: a fine-tune of a trained policy
     samples: int = 20  # K draws per window
@@ -64,6 +71,10 @@ class VarietyPlan:
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.trains not in TRAINS:
+            raise ValueError(f"trains must be one of {TRAINS}, got {self.trains!r}")
+        if self.shaper_hidden < 1:
+            raise ValueError("shaper_hidden must be >= 1")
         if self.epochs < 0 or self.samples < 1 or self.batch_size < 1 or self.max_batches < 1:
             raise ValueError("epochs must be >= 0 and samples, batch_size, max_batches >= 1")
         if not self.lr > 0 or self.fde_weight < 0 or self.ddpm_weight < 0 or self.last_states < 0:
@@ -126,31 +137,36 @@ class _Batch:
 
 
 def _loss(policy: ActionPolicy, batch: _Batch, table: np.ndarray, table_t: torch.Tensor, geo: ChunkGeometry,
-          plan: VarietyPlan) -> torch.Tensor:
-    """One step's loss under ``plan.objective`` (see the module docstring)."""
+          plan: VarietyPlan, shaper: NoiseShaper | None = None) -> torch.Tensor:
+    """One step's loss under ``plan.objective`` (see the module docstring); ``shaper``: moves the start noise."""
     k_draws = plan.samples
     cond = policy.encode_history(batch.feats)
     frames = start_frame(np.repeat(batch.history, k_draws, 0), geo)
+    init = batch.init if shaper is None else shaper(cond.repeat_interleave(k_draws, 0), batch.init)
     if plan.objective == "chain":
-        ks, states, _ = chain_states(policy, cond.repeat_interleave(k_draws, 0), batch.init, plan.ddim_steps)
+        ks, states, _ = chain_states(policy, cond.repeat_interleave(k_draws, 0), init, plan.ddim_steps)
         points = expected_points(policy, cond.repeat_interleave(k_draws, 0), states[-1], ks[-1], table_t, frames,
                                  geo, straight_through=True)
         err = point_errors(points, batch.future)
         loss = (err.mean(-1).min(1).values + plan.fde_weight * err[..., -1].min(1).values).mean()
     else:
         with torch.no_grad():
-            ks, states, bits = chain_states(policy, cond.repeat_interleave(k_draws, 0), batch.init, plan.ddim_steps)
+            ks, states, bits = chain_states(policy, cond.repeat_interleave(k_draws, 0), init, plan.ddim_steps)
         points = decode_tokens(np.repeat(batch.history, k_draws, 0), bit2int(bits).numpy(), table, geo)
         b = len(batch.history)
         win = torch.as_tensor(np.arange(b) * k_draws + winners(points, batch.future.numpy(), plan.fde_weight))
+        if shaper is None:
+            states = [a[win] for a in states]
+        else:  # the winners' chains again, now with gradients back to the shaper
+            ks, states, _ = chain_states(policy, cond, init[win], plan.ddim_steps)
         if plan.objective == "winner_points":
-            points = expected_points(policy, cond, states[-1][win], ks[-1], table_t, start_frame(batch.history, geo),
+            points = expected_points(policy, cond, states[-1], ks[-1], table_t, start_frame(batch.history, geo),
                                      geo, straight_through=False)
             err = point_errors(points, batch.future)[:, 0]
             loss = (err.mean(-1) + plan.fde_weight * err[:, -1]).mean()
         else:
             pairs = list(zip(ks, states))[-plan.last_states:] if plan.last_states else list(zip(ks, states))
-            loss = sum(F.cross_entropy(policy.code_logits(cond, a[win], torch.full((b,), k, dtype=torch.long))
+            loss = sum(F.cross_entropy(policy.code_logits(cond, a, torch.full((b,), k, dtype=torch.long))
                                        .flatten(0, 1), batch.tokens.flatten()) for k, a in pairs) / len(pairs)
     if plan.ddpm_weight:
         bits_true = int2bit(batch.tokens, policy.cfg.n_bits)
@@ -165,8 +181,9 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
 
     train: the policy's training windows (world frame, variable futures); val: its validation windows, of which
     ``plan.val_windows`` with full 12-step futures are scored after every epoch. Each step trains 3 tokens, or,
-    every other step, ``max_tokens`` on windows with futures that long. Returns the kept epoch and every
-    epoch's record (``variety_history``).
+    every other step, ``max_tokens`` on windows with futures that long. Returns the kept epoch, every epoch's
+    record (``variety_history``) and, with ``plan.trains == "shaper"``, the kept ``NoiseShaper``
+    (``noise_shaper``; the policy is then left as it was).
     """
     require_code_logits(policy.cfg)
     rng = np.random.default_rng([plan.seed, VARIETY_STREAM])
@@ -179,16 +196,22 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
     n_short = min(plan.short_tokens, n_long)
     short_idx = np.nonzero(train.future_len >= n_short * c)[0]
     long_idx = np.nonzero(train.future_len >= n_long * c)[0]
-    opt = torch.optim.AdamW(policy.parameters(), lr=plan.lr, weight_decay=0.0)
+    shaper = NoiseShaper(policy.cfg, plan.shaper_hidden) if plan.trains == "shaper" else None
+    trained = policy if shaper is None else shaper
+    frozen = [p for p in policy.parameters() if p.requires_grad] if shaper is not None else []
+    for p in frozen:  # the shaper learns in front of the policy as it is
+        p.requires_grad_(False)
+    opt = torch.optim.AdamW(trained.parameters(), lr=plan.lr, weight_decay=0.0)
     def validate() -> tuple[float, float]:  # the served sampler, unguided, on fixed noise
-        return val_min_ade(policy, vs, table, geo, plan.samples, plan.seed, plan.ddim_steps, plan.noise_scale)
+        return val_min_ade(policy, vs, table, geo, plan.samples, plan.seed, plan.ddim_steps, plan.noise_scale,
+                           shaper)
 
     ade, fde = validate()
     log = [{"epoch": 0, "val_min_ade": ade, "val_min_fde": fde}]
-    best_state = copy.deepcopy(policy.state_dict())
+    best_state = copy.deepcopy(trained.state_dict())
     for epoch in range(1, plan.epochs + 1):
         t0 = time.time()
-        policy.train()
+        trained.train()
         f_all = random_truncation(feats, rng, policy.cfg.history_dropout, dc.min_history)
         losses = []
         bar = tqdm(range(plan.max_batches), desc=f"variety {epoch}/{plan.epochs}", disable=not progress)
@@ -201,10 +224,10 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
             batch = _Batch(torch.as_tensor(f_all[idx], dtype=torch.float32), train.history[idx],
                            torch.as_tensor(train.future[idx, :tau * c], dtype=torch.float32),
                            torch.as_tensor(tokens[idx, :tau]), init)
-            loss = _loss(policy, batch, table, table_t, geo, plan)
+            loss = _loss(policy, batch, table, table_t, geo, plan, shaper)
             opt.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+            torch.nn.utils.clip_grad_norm_(trained.parameters(), 1.0)
             opt.step()
             losses.append(float(loss.detach()))
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
@@ -212,9 +235,12 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
         log.append({"epoch": epoch, "loss": float(np.mean(losses)), "val_min_ade": ade, "val_min_fde": fde,
                     "seconds": round(time.time() - t0, 1)})
         if ade + fde < min(r["val_min_ade"] + r["val_min_fde"] for r in log[:-1]):
-            best_state = copy.deepcopy(policy.state_dict())
-    policy.load_state_dict(best_state)
+            best_state = copy.deepcopy(trained.state_dict())
+    trained.load_state_dict(best_state)
+    trained.eval()
     policy.eval()
+    for p in frozen:
+        p.requires_grad_(True)
     kept = min(log, key=lambda r: r["val_min_ade"] + r["val_min_fde"])
     return {"variety_best_epoch": kept["epoch"], "variety_val_min_ade": kept["val_min_ade"],
-            "variety_val_min_fde": kept["val_min_fde"], "variety_history": log}
+            "variety_val_min_fde": kept["val_min_fde"], "variety_history": log, "noise_shaper": shaper}

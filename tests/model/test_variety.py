@@ -14,7 +14,9 @@ from model.config import DataConfig
 from model.data.synthetic import synthetic_recordings
 from model.diffusion.bits import bit2int
 from model.diffusion.history import window_features
+from model.diffusion.noise_shaper import NoiseShaper
 from model.diffusion.sampler import SampleNoise, reverse_sample
+from model.diffusion.selection import ValSet, val_min_ade
 from model.diffusion.train import window_tokens
 from model.diffusion.variety import (
     OBJECTIVES,
@@ -112,7 +114,70 @@ def test_fine_tuning_keeps_the_best_val_epoch_and_holds_its_weights(tiny_forecas
     assert changed == (kept["epoch"] > 0)
 
 
-@pytest.mark.parametrize("change", [{"objective": "nope"}, {"lr": 0.0}, {"samples": 0}, {"fde_weight": -1.0}])
+def test_an_untrained_shaper_is_the_identity_and_a_trained_one_moves_the_draws(tiny_forecaster, windows):
+    policy, table, geo = tiny_forecaster.policy, tiny_forecaster.table, tiny_forecaster.geo
+    val = windows[1]
+    vs = ValSet.build(window_features(val, DC), val.history, val.future, val.future_len, 12, 30)
+    shaper = NoiseShaper(policy.cfg, hidden=16)
+    init = torch.randn((5, 3, policy.cfg.n_bits), generator=torch.Generator().manual_seed(2))
+    cond = torch.randn((5, policy.cfg.d_model), generator=torch.Generator().manual_seed(3))
+    assert torch.equal(shaper(cond, init), init)
+    plain = val_min_ade(policy, vs, table, geo, 6, 0, 3, 1.3)
+    assert val_min_ade(policy, vs, table, geo, 6, 0, 3, 1.3, shaper) == plain
+    with torch.no_grad():
+        shaper.net[-1].bias.fill_(0.7)  # every start noise moved by 0.7: other draws
+    assert not torch.equal(shaper(cond, init), init)
+    assert val_min_ade(policy, vs, table, geo, 6, 0, 3, 1.3, shaper) != plain
+
+
+@pytest.mark.parametrize("objective", OBJECTIVES)
+def test_each_objective_trains_a_shaper_downhill_and_leaves_the_policy_alone(tiny_forecaster, windows, objective):
+    policy, table, geo = copy.deepcopy(tiny_forecaster.policy), tiny_forecaster.table, tiny_forecaster.geo
+    before_weights = copy.deepcopy(policy.state_dict())
+    train = windows[0]
+    idx, feats = _some(train, 16)
+    tokens, _ = window_tokens(train.select(idx), table, geo, policy.cfg.max_tokens, 1)
+    plan = dataclasses.replace(PLAN, objective=objective, trains="shaper")
+    init = torch.randn((len(idx) * plan.samples, 3, policy.cfg.n_bits), generator=torch.Generator().manual_seed(1))
+    batch = _Batch(feats, train.history[idx], torch.as_tensor(train.future[idx, :12], dtype=torch.float32),
+                   torch.as_tensor(tokens[:, :3]), init)
+    table_t = torch.as_tensor(table, dtype=torch.float32)
+    shaper = NoiseShaper(policy.cfg, hidden=32)
+    opt = torch.optim.Adam(shaper.parameters(), lr=3e-3)
+    for p in policy.parameters():
+        p.requires_grad_(False)
+    before = float(_loss(policy, batch, table, table_t, geo, plan, shaper).detach())
+    for _ in range(20):
+        loss = _loss(policy, batch, table, table_t, geo, plan, shaper)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(_loss(policy, batch, table, table_t, geo, plan, shaper).detach()) < before
+    assert all(torch.equal(v, before_weights[k]) for k, v in policy.state_dict().items())
+
+
+def test_a_shaper_fine_tune_keeps_its_best_val_epoch_and_returns_the_policy_unchanged(tiny_forecaster, windows):
+    train, val = windows
+    policy, table, geo = copy.deepcopy(tiny_forecaster.policy), tiny_forecaster.table, tiny_forecaster.geo
+    plan = dataclasses.replace(PLAN, epochs=2, trains="shaper", shaper_hidden=32)
+    out = finetune_variety(policy, train, val, table, geo, plan, DC, progress=False)
+    log, shaper = out["variety_history"], out["noise_shaper"]
+    kept = min(log, key=lambda r: r["val_min_ade"] + r["val_min_fde"])
+    assert out["variety_best_epoch"] == kept["epoch"] and isinstance(shaper, NoiseShaper)
+    assert all(torch.equal(a, b) for a, b in zip(policy.state_dict().values(),
+                                                 tiny_forecaster.policy.state_dict().values()))
+    assert all(p.requires_grad for p in policy.parameters())  # unfrozen again for whoever trains it next
+    # The returned shaper is the kept epoch's: scoring val with it gives that epoch's numbers.
+    vs = ValSet.build(window_features(val, DC), val.history, val.future, val.future_len, 12, plan.val_windows)
+    score = val_min_ade(policy, vs, table, geo, plan.samples, plan.seed, plan.ddim_steps, plan.noise_scale, shaper)
+    assert score[0] == pytest.approx(kept["val_min_ade"]) and score[1] == pytest.approx(kept["val_min_fde"])
+    assert out["noise_shaper"] is not None and finetune_variety(
+        policy, train, val, table, geo, dataclasses.replace(plan, epochs=0, trains="policy"), DC,
+        progress=False)["noise_shaper"] is None
+
+
+@pytest.mark.parametrize("change", [{"objective": "nope"}, {"lr": 0.0}, {"samples": 0}, {"fde_weight": -1.0},
+                                    {"trains": "codec"}, {"shaper_hidden": 0}])
 def test_the_plan_refuses_bad_values(change):
     with pytest.raises(ValueError):
         VarietyPlan(**change)
