@@ -22,6 +22,7 @@ bundle is trained with it. It stays as a tested tool for that experiment.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
 from dataclasses import dataclass
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch import nn
 from tqdm import tqdm
 
 from model.codec.chunking import ChunkGeometry, decode_soft, decode_tokens, start_frame
@@ -175,6 +177,20 @@ def _loss(policy: ActionPolicy, batch: _Batch, table: np.ndarray, table_t: torch
     return loss
 
 
+@contextlib.contextmanager
+def _frozen(module: nn.Module | None):
+    """No gradients for ``module``'s trainable parameters inside the block (None: nothing); restored after,
+    also when the block raises, so a failed fine-tune leaves the policy trainable."""
+    params = [] if module is None else [p for p in module.parameters() if p.requires_grad]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p in params:
+            p.requires_grad_(True)
+
+
 def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: np.ndarray, geo: ChunkGeometry,
                      plan: VarietyPlan, dc: DataConfig, progress: bool = True) -> dict:
     """Fine-tune ``policy`` in place on ``train``; keep the epoch (0: the start) of the least val minADE + minFDE.
@@ -198,49 +214,45 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
     long_idx = np.nonzero(train.future_len >= n_long * c)[0]
     shaper = NoiseShaper(policy.cfg, plan.shaper_hidden) if plan.trains == "shaper" else None
     trained = policy if shaper is None else shaper
-    frozen = [p for p in policy.parameters() if p.requires_grad] if shaper is not None else []
-    for p in frozen:  # the shaper learns in front of the policy as it is
-        p.requires_grad_(False)
     opt = torch.optim.AdamW(trained.parameters(), lr=plan.lr, weight_decay=0.0)
     def validate() -> tuple[float, float]:  # the served sampler, unguided, on fixed noise
         return val_min_ade(policy, vs, table, geo, plan.samples, plan.seed, plan.ddim_steps, plan.noise_scale,
                            shaper)
 
-    ade, fde = validate()
-    log = [{"epoch": 0, "val_min_ade": ade, "val_min_fde": fde}]
-    best_state = copy.deepcopy(trained.state_dict())
-    for epoch in range(1, plan.epochs + 1):
-        t0 = time.time()
-        trained.train()
-        f_all = random_truncation(feats, rng, policy.cfg.history_dropout, dc.min_history)
-        losses = []
-        bar = tqdm(range(plan.max_batches), desc=f"variety {epoch}/{plan.epochs}", disable=not progress)
-        for step in bar:
-            long = n_long > n_short and len(long_idx) >= plan.batch_size and step % 2 == 1
-            pool = long_idx if long else short_idx
-            idx = rng.choice(pool, min(plan.batch_size, len(pool)), replace=False)
-            tau = n_long if long else n_short
-            init = torch.randn((len(idx) * plan.samples, tau, policy.cfg.n_bits), generator=gen) * plan.noise_scale
-            batch = _Batch(torch.as_tensor(f_all[idx], dtype=torch.float32), train.history[idx],
-                           torch.as_tensor(train.future[idx, :tau * c], dtype=torch.float32),
-                           torch.as_tensor(tokens[idx, :tau]), init)
-            loss = _loss(policy, batch, table, table_t, geo, plan, shaper)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(trained.parameters(), 1.0)
-            opt.step()
-            losses.append(float(loss.detach()))
-            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+    with _frozen(policy if shaper is not None else None):  # a shaper learns in front of the policy as it is
         ade, fde = validate()
-        log.append({"epoch": epoch, "loss": float(np.mean(losses)), "val_min_ade": ade, "val_min_fde": fde,
-                    "seconds": round(time.time() - t0, 1)})
-        if ade + fde < min(r["val_min_ade"] + r["val_min_fde"] for r in log[:-1]):
-            best_state = copy.deepcopy(trained.state_dict())
-    trained.load_state_dict(best_state)
-    trained.eval()
-    policy.eval()
-    for p in frozen:
-        p.requires_grad_(True)
+        log = [{"epoch": 0, "val_min_ade": ade, "val_min_fde": fde}]
+        best_state = copy.deepcopy(trained.state_dict())
+        for epoch in range(1, plan.epochs + 1):
+            t0 = time.time()
+            trained.train()
+            f_all = random_truncation(feats, rng, policy.cfg.history_dropout, dc.min_history)
+            losses = []
+            bar = tqdm(range(plan.max_batches), desc=f"variety {epoch}/{plan.epochs}", disable=not progress)
+            for step in bar:
+                long = n_long > n_short and len(long_idx) >= plan.batch_size and step % 2 == 1
+                pool = long_idx if long else short_idx
+                idx = rng.choice(pool, min(plan.batch_size, len(pool)), replace=False)
+                tau = n_long if long else n_short
+                init = torch.randn((len(idx) * plan.samples, tau, policy.cfg.n_bits), generator=gen) * plan.noise_scale
+                batch = _Batch(torch.as_tensor(f_all[idx], dtype=torch.float32), train.history[idx],
+                               torch.as_tensor(train.future[idx, :tau * c], dtype=torch.float32),
+                               torch.as_tensor(tokens[idx, :tau]), init)
+                loss = _loss(policy, batch, table, table_t, geo, plan, shaper)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(trained.parameters(), 1.0)
+                opt.step()
+                losses.append(float(loss.detach()))
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+            ade, fde = validate()
+            log.append({"epoch": epoch, "loss": float(np.mean(losses)), "val_min_ade": ade, "val_min_fde": fde,
+                        "seconds": round(time.time() - t0, 1)})
+            if ade + fde < min(r["val_min_ade"] + r["val_min_fde"] for r in log[:-1]):
+                best_state = copy.deepcopy(trained.state_dict())
+        trained.load_state_dict(best_state)
+        trained.eval()
+        policy.eval()
     kept = min(log, key=lambda r: r["val_min_ade"] + r["val_min_fde"])
     return {"variety_best_epoch": kept["epoch"], "variety_val_min_ade": kept["val_min_ade"],
             "variety_val_min_fde": kept["val_min_fde"], "variety_history": log, "noise_shaper": shaper}

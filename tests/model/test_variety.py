@@ -22,6 +22,7 @@ from model.diffusion.variety import (
     OBJECTIVES,
     VarietyPlan,
     _Batch,
+    _frozen,
     _loss,
     chain_states,
     expected_points,
@@ -174,6 +175,15 @@ def test_a_shaper_fine_tune_keeps_its_best_val_epoch_and_returns_the_policy_unch
     assert out["noise_shaper"] is not None and finetune_variety(
         policy, train, val, table, geo, dataclasses.replace(plan, epochs=0, trains="policy"), DC,
         progress=False)["noise_shaper"] is None
+
+
+def test_a_frozen_policy_is_trainable_again_after_the_block_even_when_it_raises():
+    net = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Linear(2, 1))
+    net[1].bias.requires_grad_(False)  # frozen by its owner before: stays frozen
+    with pytest.raises(RuntimeError), _frozen(net):
+        assert not any(p.requires_grad for p in net.parameters())
+        raise RuntimeError("a failed epoch")
+    assert [p.requires_grad for p in net.parameters()] == [True, True, True, False]
 
 
 @pytest.mark.parametrize("change", [{"objective": "nope"}, {"lr": 0.0}, {"samples": 0}, {"fde_weight": -1.0},
