@@ -15,6 +15,7 @@ scaled start noise, threshold tokens, the code table), unguided. Three objective
 
 With ``trains="shaper"`` the policy stays frozen and the same objectives train a ``NoiseShaper`` in front of
 it instead (the start noise it is given is moved before the chain; gradients reach it through the chain).
+``trains="set_shaper"`` trains a ``SetNoiseShaper``, which moves each window's K start noises together.
 
 Measured on ETH/UCY neither helps (``scripts/variety_finetune.py``, results in ``scripts/results/variety/``): no
 bundle is trained with it. It stays as a tested tool for that experiment.
@@ -38,7 +39,7 @@ from model.config import DataConfig
 from model.data.windows import Windows
 from model.diffusion.bits import bit2int, int2bit
 from model.diffusion.history import random_truncation, window_features
-from model.diffusion.noise_shaper import NoiseShaper
+from model.diffusion.noise_shaper import NoiseShaper, SetNoiseShaper
 from model.diffusion.policy import ActionPolicy, require_code_logits
 from model.diffusion.sampler import ddim_visits
 from model.diffusion.selection import ValSet, val_min_ade
@@ -46,7 +47,10 @@ from model.diffusion.train import window_tokens
 
 VARIETY_STREAM = 17  # the fine-tune's own random stream (window order, truncation), next to the seed
 OBJECTIVES = ("chain", "winner_codes", "winner_points")
-TRAINS = ("policy", "shaper")  # what a fine-tune changes: the policy's weights, or a start-noise shaper before it
+# What a fine-tune changes: the policy's weights, or a start-noise shaper before it (one draw at a time, or
+# each window's K draws together).
+TRAINS = ("policy", "shaper", "set_shaper")
+SET_SHAPER_HEADS = 4  # attention heads of a set shaper
 
 
 @dataclass(frozen=True)
@@ -55,7 +59,7 @@ class VarietyPlan:
 
     objective: str = "winner_points"  # one of OBJECTIVES
     trains: str = "policy"  # one of TRAINS
-    shaper_hidden: int = 256  # width of the shaper's hidden layers (trains="shaper")
+    shaper_hidden: int = 256  # width of the shaper's hidden layers (trains="shaper" or "set_shaper")
     epochs: int = 2
     lr: float = 1e-4  # AdamW, constant: a fine-tune of a trained policy
     samples: int = 20  # K draws per window
@@ -77,6 +81,8 @@ class VarietyPlan:
             raise ValueError(f"trains must be one of {TRAINS}, got {self.trains!r}")
         if self.shaper_hidden < 1:
             raise ValueError("shaper_hidden must be >= 1")
+        if self.trains == "set_shaper" and self.shaper_hidden % SET_SHAPER_HEADS:
+            raise ValueError(f"a set shaper's shaper_hidden must be a multiple of {SET_SHAPER_HEADS} (its heads)")
         if self.epochs < 0 or self.samples < 1 or self.batch_size < 1 or self.max_batches < 1:
             raise ValueError("epochs must be >= 0 and samples, batch_size, max_batches >= 1")
         if not self.lr > 0 or self.fde_weight < 0 or self.ddpm_weight < 0 or self.last_states < 0:
@@ -139,7 +145,7 @@ class _Batch:
 
 
 def _loss(policy: ActionPolicy, batch: _Batch, table: np.ndarray, table_t: torch.Tensor, geo: ChunkGeometry,
-          plan: VarietyPlan, shaper: NoiseShaper | None = None) -> torch.Tensor:
+          plan: VarietyPlan, shaper: nn.Module | None = None) -> torch.Tensor:
     """One step's loss under ``plan.objective`` (see the module docstring); ``shaper``: moves the start noise."""
     k_draws = plan.samples
     cond = policy.encode_history(batch.feats)
@@ -177,6 +183,15 @@ def _loss(policy: ActionPolicy, batch: _Batch, table: np.ndarray, table_t: torch
     return loss
 
 
+def _new_shaper(policy: ActionPolicy, plan: VarietyPlan) -> nn.Module | None:
+    """The untrained shaper ``plan.trains`` names, sized for ``policy`` (None when the policy itself trains)."""
+    if plan.trains == "shaper":
+        return NoiseShaper(policy.cfg, plan.shaper_hidden)
+    if plan.trains == "set_shaper":
+        return SetNoiseShaper(policy.cfg, plan.shaper_hidden, plan.samples, SET_SHAPER_HEADS)
+    return None
+
+
 @contextlib.contextmanager
 def _frozen(module: nn.Module | None):
     """No gradients for ``module``'s trainable parameters inside the block (None: nothing); restored after,
@@ -198,8 +213,8 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
     train: the policy's training windows (world frame, variable futures); val: its validation windows, of which
     ``plan.val_windows`` with full 12-step futures are scored after every epoch. Each step trains 3 tokens, or,
     every other step, ``max_tokens`` on windows with futures that long. Returns the kept epoch, every epoch's
-    record (``variety_history``) and, with ``plan.trains == "shaper"``, the kept ``NoiseShaper``
-    (``noise_shaper``; the policy is then left as it was).
+    record (``variety_history``) and, when ``plan.trains`` is a shaper, the kept ``NoiseShaper`` or
+    ``SetNoiseShaper`` (``noise_shaper``; the policy is then left as it was).
     """
     require_code_logits(policy.cfg)
     rng = np.random.default_rng([plan.seed, VARIETY_STREAM])
@@ -212,7 +227,7 @@ def finetune_variety(policy: ActionPolicy, train: Windows, val: Windows, table: 
     n_short = min(plan.short_tokens, n_long)
     short_idx = np.nonzero(train.future_len >= n_short * c)[0]
     long_idx = np.nonzero(train.future_len >= n_long * c)[0]
-    shaper = NoiseShaper(policy.cfg, plan.shaper_hidden) if plan.trains == "shaper" else None
+    shaper = _new_shaper(policy, plan)
     trained = policy if shaper is None else shaper
     opt = torch.optim.AdamW(trained.parameters(), lr=plan.lr, weight_decay=0.0)
     def validate() -> tuple[float, float]:  # the served sampler, unguided, on fixed noise

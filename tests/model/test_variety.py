@@ -14,7 +14,7 @@ from model.config import DataConfig
 from model.data.synthetic import synthetic_recordings
 from model.diffusion.bits import bit2int
 from model.diffusion.history import window_features
-from model.diffusion.noise_shaper import NoiseShaper
+from model.diffusion.noise_shaper import NoiseShaper, SetNoiseShaper
 from model.diffusion.sampler import SampleNoise, reverse_sample
 from model.diffusion.selection import ValSet, val_min_ade
 from model.diffusion.train import window_tokens
@@ -131,6 +131,50 @@ def test_an_untrained_shaper_is_the_identity_and_a_trained_one_moves_the_draws(t
     assert val_min_ade(policy, vs, table, geo, 6, 0, 3, 1.3, shaper) != plain
 
 
+def test_a_set_shaper_starts_as_the_identity_and_shapes_each_window_s_draws_together(tiny_forecaster):
+    cfg = tiny_forecaster.policy.cfg
+    shaper = SetNoiseShaper(cfg, hidden=16, samples=3)
+    init = torch.randn((6, 2, cfg.n_bits), generator=torch.Generator().manual_seed(2))  # two windows of 3 draws
+    cond = torch.randn((2, cfg.d_model), generator=torch.Generator().manual_seed(3)).repeat_interleave(3, 0)
+    assert torch.equal(shaper(cond, init), init)
+    with torch.no_grad():
+        for p in shaper.out[-1].parameters():
+            p.normal_(0, 0.5, generator=torch.Generator().manual_seed(4))
+    moved = shaper(cond, init)
+    other = init.clone()
+    other[2] += 1.0  # the first window's third draw only
+    again = shaper(cond, other)
+    # Changing one draw's noise moves its window's other draws (they see each other) and no other window's.
+    assert not torch.allclose(again[:2], moved[:2])
+    assert torch.allclose(again[3:], moved[3:])
+    with pytest.raises(ValueError, match="groups of 3"):
+        shaper(cond[:4], init[:4])
+
+
+@pytest.mark.parametrize("objective", OBJECTIVES)
+def test_each_objective_trains_a_set_shaper_downhill(tiny_forecaster, windows, objective):
+    policy, table, geo = copy.deepcopy(tiny_forecaster.policy), tiny_forecaster.table, tiny_forecaster.geo
+    train = windows[0]
+    idx, feats = _some(train, 16)
+    tokens, _ = window_tokens(train.select(idx), table, geo, policy.cfg.max_tokens, 1)
+    plan = dataclasses.replace(PLAN, objective=objective, trains="set_shaper")
+    init = torch.randn((len(idx) * plan.samples, 3, policy.cfg.n_bits), generator=torch.Generator().manual_seed(1))
+    batch = _Batch(feats, train.history[idx], torch.as_tensor(train.future[idx, :12], dtype=torch.float32),
+                   torch.as_tensor(tokens[:, :3]), init)
+    table_t = torch.as_tensor(table, dtype=torch.float32)
+    torch.manual_seed(0)  # the shaper's initial weights: the same whichever tests ran before
+    shaper = SetNoiseShaper(policy.cfg, hidden=32, samples=plan.samples)
+    opt = torch.optim.Adam(shaper.parameters(), lr=3e-3)
+    with _frozen(policy):
+        before = float(_loss(policy, batch, table, table_t, geo, plan, shaper).detach())
+        for _ in range(20):
+            loss = _loss(policy, batch, table, table_t, geo, plan, shaper)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        assert float(_loss(policy, batch, table, table_t, geo, plan, shaper).detach()) < before
+
+
 @pytest.mark.parametrize("objective", OBJECTIVES)
 def test_each_objective_trains_a_shaper_downhill_and_leaves_the_policy_alone(tiny_forecaster, windows, objective):
     policy, table, geo = copy.deepcopy(tiny_forecaster.policy), tiny_forecaster.table, tiny_forecaster.geo
@@ -143,6 +187,7 @@ def test_each_objective_trains_a_shaper_downhill_and_leaves_the_policy_alone(tin
     batch = _Batch(feats, train.history[idx], torch.as_tensor(train.future[idx, :12], dtype=torch.float32),
                    torch.as_tensor(tokens[:, :3]), init)
     table_t = torch.as_tensor(table, dtype=torch.float32)
+    torch.manual_seed(0)  # the shaper's initial weights: the same whichever tests ran before
     shaper = NoiseShaper(policy.cfg, hidden=32)
     opt = torch.optim.Adam(shaper.parameters(), lr=3e-3)
     for p in policy.parameters():
@@ -175,6 +220,8 @@ def test_a_shaper_fine_tune_keeps_its_best_val_epoch_and_returns_the_policy_unch
     assert out["noise_shaper"] is not None and finetune_variety(
         policy, train, val, table, geo, dataclasses.replace(plan, epochs=0, trains="policy"), DC,
         progress=False)["noise_shaper"] is None
+    assert isinstance(finetune_variety(policy, train, val, table, geo, dataclasses.replace(
+        plan, epochs=0, trains="set_shaper"), DC, progress=False)["noise_shaper"], SetNoiseShaper)
 
 
 def test_a_frozen_policy_is_trainable_again_after_the_block_even_when_it_raises():
@@ -187,7 +234,8 @@ def test_a_frozen_policy_is_trainable_again_after_the_block_even_when_it_raises(
 
 
 @pytest.mark.parametrize("change", [{"objective": "nope"}, {"lr": 0.0}, {"samples": 0}, {"fde_weight": -1.0},
-                                    {"trains": "codec"}, {"shaper_hidden": 0}])
+                                    {"trains": "codec"}, {"shaper_hidden": 0},
+                                    {"trains": "set_shaper", "shaper_hidden": 30}])
 def test_the_plan_refuses_bad_values(change):
     with pytest.raises(ValueError):
         VarietyPlan(**change)
