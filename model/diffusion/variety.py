@@ -184,12 +184,17 @@ def _loss(policy: ActionPolicy, batch: _Batch, table: np.ndarray, table_t: torch
 
 
 def _new_shaper(policy: ActionPolicy, plan: VarietyPlan) -> nn.Module | None:
-    """The untrained shaper ``plan.trains`` names, sized for ``policy`` (None when the policy itself trains)."""
-    if plan.trains == "shaper":
-        return NoiseShaper(policy.cfg, plan.shaper_hidden)
-    if plan.trains == "set_shaper":
+    """The untrained shaper ``plan.trains`` names, sized for ``policy`` (None when the policy itself trains).
+
+    Its initial weights come from ``plan.seed``, not from the global generator, so a fine-tune is repeatable.
+    """
+    if plan.trains == "policy":
+        return None
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(plan.seed)
+        if plan.trains == "shaper":
+            return NoiseShaper(policy.cfg, plan.shaper_hidden)
         return SetNoiseShaper(policy.cfg, plan.shaper_hidden, plan.samples, SET_SHAPER_HEADS)
-    return None
 
 
 @contextlib.contextmanager

@@ -24,6 +24,7 @@ from model.diffusion.variety import (
     _Batch,
     _frozen,
     _loss,
+    _new_shaper,
     chain_states,
     expected_points,
     finetune_variety,
@@ -222,6 +223,19 @@ def test_a_shaper_fine_tune_keeps_its_best_val_epoch_and_returns_the_policy_unch
         progress=False)["noise_shaper"] is None
     assert isinstance(finetune_variety(policy, train, val, table, geo, dataclasses.replace(
         plan, epochs=0, trains="set_shaper"), DC, progress=False)["noise_shaper"], SetNoiseShaper)
+
+
+@pytest.mark.parametrize("trains", ["shaper", "set_shaper"])
+def test_a_shaper_s_initial_weights_come_from_the_plan_s_seed(tiny_forecaster, trains):
+    policy = tiny_forecaster.policy
+    plan = dataclasses.replace(PLAN, trains=trains, shaper_hidden=32)
+    first = _new_shaper(policy, plan).state_dict()
+    torch.rand(7)  # the global generator moves on; the shaper does not follow it
+    again = _new_shaper(policy, plan).state_dict()
+    other = _new_shaper(policy, dataclasses.replace(plan, seed=1)).state_dict()
+    assert all(torch.equal(v, again[k]) for k, v in first.items())
+    assert not all(torch.equal(v, other[k]) for k, v in first.items())
+    assert _new_shaper(policy, dataclasses.replace(plan, trains="policy")) is None
 
 
 def test_a_frozen_policy_is_trainable_again_after_the_block_even_when_it_raises():
