@@ -152,19 +152,21 @@ def test_a_set_shaper_starts_as_the_identity_and_shapes_each_window_s_draws_toge
         shaper(cond[:4], init[:4])
 
 
+@pytest.mark.parametrize("trains", ["shaper", "set_shaper"])
 @pytest.mark.parametrize("objective", OBJECTIVES)
-def test_each_objective_trains_a_set_shaper_downhill(tiny_forecaster, windows, objective):
+def test_each_objective_trains_a_shaper_downhill_and_leaves_the_policy_alone(tiny_forecaster, windows, objective,
+                                                                             trains):
     policy, table, geo = copy.deepcopy(tiny_forecaster.policy), tiny_forecaster.table, tiny_forecaster.geo
+    before_weights = copy.deepcopy(policy.state_dict())
     train = windows[0]
     idx, feats = _some(train, 16)
     tokens, _ = window_tokens(train.select(idx), table, geo, policy.cfg.max_tokens, 1)
-    plan = dataclasses.replace(PLAN, objective=objective, trains="set_shaper")
+    plan = dataclasses.replace(PLAN, objective=objective, trains=trains, shaper_hidden=32)
     init = torch.randn((len(idx) * plan.samples, 3, policy.cfg.n_bits), generator=torch.Generator().manual_seed(1))
     batch = _Batch(feats, train.history[idx], torch.as_tensor(train.future[idx, :12], dtype=torch.float32),
                    torch.as_tensor(tokens[:, :3]), init)
     table_t = torch.as_tensor(table, dtype=torch.float32)
-    torch.manual_seed(0)  # the shaper's initial weights: the same whichever tests ran before
-    shaper = SetNoiseShaper(policy.cfg, hidden=32, samples=plan.samples)
+    shaper = _new_shaper(policy, plan)  # seeded by the plan: the same whichever tests ran before
     opt = torch.optim.Adam(shaper.parameters(), lr=3e-3)
     with _frozen(policy):
         before = float(_loss(policy, batch, table, table_t, geo, plan, shaper).detach())
@@ -174,32 +176,6 @@ def test_each_objective_trains_a_set_shaper_downhill(tiny_forecaster, windows, o
             loss.backward()
             opt.step()
         assert float(_loss(policy, batch, table, table_t, geo, plan, shaper).detach()) < before
-
-
-@pytest.mark.parametrize("objective", OBJECTIVES)
-def test_each_objective_trains_a_shaper_downhill_and_leaves_the_policy_alone(tiny_forecaster, windows, objective):
-    policy, table, geo = copy.deepcopy(tiny_forecaster.policy), tiny_forecaster.table, tiny_forecaster.geo
-    before_weights = copy.deepcopy(policy.state_dict())
-    train = windows[0]
-    idx, feats = _some(train, 16)
-    tokens, _ = window_tokens(train.select(idx), table, geo, policy.cfg.max_tokens, 1)
-    plan = dataclasses.replace(PLAN, objective=objective, trains="shaper")
-    init = torch.randn((len(idx) * plan.samples, 3, policy.cfg.n_bits), generator=torch.Generator().manual_seed(1))
-    batch = _Batch(feats, train.history[idx], torch.as_tensor(train.future[idx, :12], dtype=torch.float32),
-                   torch.as_tensor(tokens[:, :3]), init)
-    table_t = torch.as_tensor(table, dtype=torch.float32)
-    torch.manual_seed(0)  # the shaper's initial weights: the same whichever tests ran before
-    shaper = NoiseShaper(policy.cfg, hidden=32)
-    opt = torch.optim.Adam(shaper.parameters(), lr=3e-3)
-    for p in policy.parameters():
-        p.requires_grad_(False)
-    before = float(_loss(policy, batch, table, table_t, geo, plan, shaper).detach())
-    for _ in range(20):
-        loss = _loss(policy, batch, table, table_t, geo, plan, shaper)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    assert float(_loss(policy, batch, table, table_t, geo, plan, shaper).detach()) < before
     assert all(torch.equal(v, before_weights[k]) for k, v in policy.state_dict().items())
 
 
