@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.bundle import BuildStep, build_history, check_inference, load_model, save_model
+from model.bundle import BuildStep, LoadedModel, build_history, check_inference, load_model, save_model
 from model.checkpoint import software_version
 from model.codec.chunking import ChunkGeometry
 from model.codec.haq import HAQCodec
 from model.codec.train import roundtrip, train_codec
-from model.config import CodecConfig, DataConfig, InferenceConfig, PolicyConfig, TrainConfig, to_dict
+from model.config import CodecConfig, DataConfig, InferenceConfig, PolicyConfig, TrainConfig, from_dict, to_dict
 from model.data.augment import augment_recordings, jitter_recordings
 from model.data.reader import Recording
 from model.data.splits import load_split, split_files
@@ -86,6 +86,19 @@ def job_windows(job: TrainJob, recordings: tuple[list[Recording], list[Recording
     return (train, val, policy_windows(train_recs, job.data, job.train.train_context),
             thin(policy_windows(val_recs, val_cfg, job.train.train_context)), prov)
 
+
+
+def fold_policy_windows(fold_dir: Path, data_dir: Path, scene: str) -> tuple[LoadedModel, Windows, Windows]:
+    """A trained fold's bundle and its policy's own training and validation windows: ``(bundle, train, val)``.
+
+    The windows are rebuilt from the bundle's manifest (its data config and recipe: context, augmented
+    copies), as the fold's training saw them; never the test scene.
+    """
+    fold = load_model(fold_dir)
+    job = TrainJob(out=fold_dir, data_dir=data_dir, scene=scene, data=fold.data_cfg,
+                   train=from_dict(TrainConfig, fold.manifest["train_config"]))
+    _, _, train, val, _ = job_windows(job)
+    return fold, train, val
 
 def policy_windows(recordings: list[Recording], dc: DataConfig, train_context: str) -> Windows:
     """The policy's windows of ``recordings``, with the recording's context or the service's (``train_context``)."""

@@ -27,12 +27,10 @@ from pathlib import Path
 
 import torch
 
-from model.bundle import load_model
-from model.config import TrainConfig, from_dict
 from model.data.splits import SCENES
 from model.diffusion.variety import OBJECTIVES, VarietyPlan, finetune_variety
 from model.reports import provenance
-from model.train import TrainJob, geometry, job_windows
+from model.train import fold_policy_windows, geometry
 
 RESULTS = Path(__file__).resolve().parent / "results" / "variety"
 PLAN_ARGS = [f.name for f in fields(VarietyPlan) if f.name not in ("seed",)]
@@ -69,11 +67,7 @@ def main() -> int:
     else:
         torch.set_num_threads(args.threads)
         started = time.time()
-        fold = load_model(Path(args.folds) / args.scene)
-        train_cfg = from_dict(TrainConfig, fold.manifest["train_config"])
-        job = TrainJob(out=Path(args.folds) / args.scene, data_dir=Path(args.data_dir), scene=args.scene,
-                       data=fold.data_cfg, train=train_cfg)
-        _, _, train, val, _ = job_windows(job)
+        fold, train, val = fold_policy_windows(Path(args.folds) / args.scene, Path(args.data_dir), args.scene)
         geo = geometry(fold.data_cfg, fold.codec.cfg)
         result = finetune_variety(fold.policy, train, val, fold.codec.code_table().double().numpy(), geo, plan,
                                   fold.data_cfg)

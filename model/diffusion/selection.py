@@ -39,10 +39,10 @@ class ValSet:
 
 
 @torch.no_grad()
-def val_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: ChunkGeometry, num_samples: int,
-                seed: int, ddim_steps: int | None = None, noise_scale: float = 1.0,
-                shaper: torch.nn.Module | None = None) -> tuple[float, float]:
-    """minADE@K and minFDE@K (m) of unguided samples on ``val``, on fixed noise (comparable across epochs).
+def val_draws(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: ChunkGeometry, num_samples: int,
+              seed: int, ddim_steps: int | None = None, noise_scale: float = 1.0,
+              shaper: torch.nn.Module | None = None) -> np.ndarray:
+    """Unguided draws ``(N, num_samples, T, 2)`` (world frame) for ``val``'s windows, on fixed noise.
 
     The sampler: DDPM over all steps (None), or DDIM with ``ddim_steps``, from start noise of std ``noise_scale``,
     moved by ``shaper(encodings (B, d), start noise (B, tau, n_bits))`` when one is given.
@@ -60,4 +60,12 @@ def val_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: Chunk
     bits = reverse_sample(policy, cond, noise, ddim_steps=ddim_steps)
     tokens = bit2int(bits).numpy()
     traj = decode_tokens(np.repeat(val.history, num_samples, 0), tokens, table, geo)
-    return min_ade_fde(traj.reshape(n, num_samples, steps, 2), val.future)
+    return traj.reshape(n, num_samples, steps, 2)
+
+
+def val_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: ChunkGeometry, num_samples: int,
+                seed: int, ddim_steps: int | None = None, noise_scale: float = 1.0,
+                shaper: torch.nn.Module | None = None) -> tuple[float, float]:
+    """minADE@K and minFDE@K (m) of ``val_draws`` on ``val`` (comparable across epochs: fixed noise)."""
+    return min_ade_fde(val_draws(policy, val, table, geo, num_samples, seed, ddim_steps, noise_scale, shaper),
+                       val.future)
