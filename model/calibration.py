@@ -28,7 +28,7 @@ def heading_calibration(draws: np.ndarray, truth: np.ndarray, history: np.ndarra
     |offset| across the heading over the truth's) and ``cross_rank`` (mean share of draws nearer the heading
     line than the truth: below 0.5 when the draws are too wide).
     """
-    n, m, t = draws.shape[:3]
+    m, t = draws.shape[1:3]
     last = history[:, -1] - history[:, -2]
     moving = np.hypot(last[:, 0], last[:, 1]) >= min_speed_step
     origin, heading = agent_frame(history[moving], min_step)

@@ -87,7 +87,6 @@ def job_windows(job: TrainJob, recordings: tuple[list[Recording], list[Recording
             thin(policy_windows(val_recs, val_cfg, job.train.train_context)), prov)
 
 
-
 def fold_policy_windows(fold_dir: Path, data_dir: Path, scene: str) -> tuple[LoadedModel, Windows, Windows]:
     """A trained fold's bundle and its policy's own training and validation windows: ``(bundle, train, val)``.
 
@@ -99,6 +98,7 @@ def fold_policy_windows(fold_dir: Path, data_dir: Path, scene: str) -> tuple[Loa
                    train=from_dict(TrainConfig, fold.manifest["train_config"]))
     _, _, train, val, _ = job_windows(job)
     return fold, train, val
+
 
 def policy_windows(recordings: list[Recording], dc: DataConfig, train_context: str) -> Windows:
     """The policy's windows of ``recordings``, with the recording's context or the service's (``train_context``)."""

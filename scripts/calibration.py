@@ -72,14 +72,15 @@ def main() -> int:
             started = time.time()
             draws = val_draws(fold.policy, vs, table, geo, args.draws, args.seed, args.ddim_steps, scale)
             cal = heading_calibration(draws, vs.future, vs.history, dc.stationary_speed * dc.dt, MIN_SPEED_STEP)
+            seconds = round(time.time() - started)
             cache["cells"][f"{scene}@{scale:g}"] = {
                 "scene": scene, "noise_scale": scale, "draws": args.draws, "windows": len(vs.future),
                 "bundle": fold.identity[:16], "command": shlex.join(["python", *sys.argv]),
                 "commit": provenance.commit(), "machine": f"{platform.machine()}, {args.threads} torch threads",
                 "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                "seconds": round(time.time() - started), **cal}
+                "seconds": seconds, **cal}
             cache_path.write_text(json.dumps(cache, indent=1, sort_keys=True) + "\n")
-            print(f"{scene} @ {scale:g}: {round(time.time() - started)} s", flush=True)
+            print(f"{scene} @ {scale:g}: {seconds} s", flush=True)
     (out / "calibration.md").write_text(report(cache["cells"]) + "\n")
     print(report(cache["cells"]))
     return 0

@@ -3,9 +3,8 @@
 Loads a leave-one-scene-out checkpoint, rebuilds its policy's training and validation windows from its own
 manifest (data config and recipe: context, augmented copies), fine-tunes the policy (or, with ``--trains
 shaper`` or ``set_shaper``, a start-noise shaper in front of the frozen policy) with
-``model.diffusion.variety.finetune_variety``
-and records minADE/minFDE@K of unguided served draws (DDIM, threshold tokens) on val before and after each
-epoch. Nothing is written to the checkpoint.
+``model.diffusion.variety.finetune_variety`` and records minADE/minFDE@K of unguided served draws (DDIM,
+threshold tokens) on val before and after each epoch. Nothing is written to the checkpoint.
 
     python scripts/variety_finetune.py --data-dir ../shared/data/eth_ucy --folds runs/folds_new --scene zara1 \
         --objective winner_points --lr 1e-4 --epochs 2 [--trains shaper|set_shaper] [--name NAME] [--threads 1]

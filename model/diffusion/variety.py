@@ -149,17 +149,17 @@ def _loss(policy: ActionPolicy, batch: _Batch, table: np.ndarray, table_t: torch
     """One step's loss under ``plan.objective`` (see the module docstring); ``shaper``: moves the start noise."""
     k_draws = plan.samples
     cond = policy.encode_history(batch.feats)
+    cond_k = cond.repeat_interleave(k_draws, 0)  # one row per draw
     frames = start_frame(np.repeat(batch.history, k_draws, 0), geo)
-    init = batch.init if shaper is None else shaper(cond.repeat_interleave(k_draws, 0), batch.init)
+    init = batch.init if shaper is None else shaper(cond_k, batch.init)
     if plan.objective == "chain":
-        ks, states, _ = chain_states(policy, cond.repeat_interleave(k_draws, 0), init, plan.ddim_steps)
-        points = expected_points(policy, cond.repeat_interleave(k_draws, 0), states[-1], ks[-1], table_t, frames,
-                                 geo, straight_through=True)
+        ks, states, _ = chain_states(policy, cond_k, init, plan.ddim_steps)
+        points = expected_points(policy, cond_k, states[-1], ks[-1], table_t, frames, geo, straight_through=True)
         err = point_errors(points, batch.future)
         loss = (err.mean(-1).min(1).values + plan.fde_weight * err[..., -1].min(1).values).mean()
     else:
         with torch.no_grad():
-            ks, states, bits = chain_states(policy, cond.repeat_interleave(k_draws, 0), init, plan.ddim_steps)
+            ks, states, bits = chain_states(policy, cond_k, init, plan.ddim_steps)
         points = decode_tokens(np.repeat(batch.history, k_draws, 0), bit2int(bits).numpy(), table, geo)
         b = len(batch.history)
         win = torch.as_tensor(np.arange(b) * k_draws + winners(points, batch.future.numpy(), plan.fde_weight))
