@@ -33,8 +33,8 @@ def neighbor_context(histories: list[np.ndarray], n_sectors: int, radius: float,
     for all pairs at once (a scene of 64 agents took 14 ms agent by agent).
     """
     a = len(histories)
-    if a == 1:
-        return [np.zeros((len(histories[0]), n_sectors))]
+    if a == 1 or n_sectors == 0:
+        return [np.zeros((len(h), n_sectors)) for h in histories]
     t = max(len(h) for h in histories)
     pos = np.full((a, t, 2), np.nan)  # histories aligned at their last step, NaN before their first
     head = np.zeros((a, t))
@@ -54,10 +54,10 @@ def scene_features(histories: list[np.ndarray], contexts: list[np.ndarray] | Non
     """Policy features ``(A, obs_steps, feature_dim(context_dim))`` of the agents of one scene.
 
     contexts: per agent (T_i, context_dim), or None; given contexts win (evaluation passes the recording's
-    own). Without them the context comes from the other agents, unless ``context_source`` is "caller".
-    Histories of one length are featurised together.
+    own). Without them the context comes from the other agents when ``context_source`` is "neighbors", and is
+    zero otherwise ("none", or "caller" without arrays). Histories of one length are featurised together.
     """
-    if contexts is None and context_source != "caller":
+    if contexts is None and context_source == "neighbors":
         contexts = neighbor_context(histories, dc.context_sectors, dc.context_radius, min_step)
     out = np.empty((len(histories), dc.obs_steps, feature_dim(dc.context_dim)))
     for idx in indices_by_length(histories):

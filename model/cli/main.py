@@ -48,6 +48,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plain-vq", action="store_true", help="plain VQ-VAE without the top (context) level")
     p.add_argument("--future-steps", type=int, default=DataConfig().future_steps,
                    help="longest training future (steps)")
+    p.add_argument("--context-sectors", type=_non_negative_int, default=DataConfig().context_sectors,
+                   help="angular sectors of the social context (0: no social context; the codec then has no "
+                   "top level and callers send histories only)")
     p.add_argument("--synthetic-recordings", type=int, default=TrainJob.synthetic_recordings,
                    help="recordings of synthetic walkers without --data-dir")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
@@ -98,6 +101,17 @@ def _share(text: str) -> float:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
 def _non_negative_float(text: str) -> float:
     """argparse type: a finite float >= 0, so a typo is a usage error, not a diverging run."""
     import math
@@ -111,6 +125,14 @@ def _non_negative_float(text: str) -> float:
     return value
 
 
+def _inference_changes(args: argparse.Namespace) -> dict:
+    """The command line's inference settings; a model without social context reads none from its callers."""
+    changes = inference_changes(args)
+    if args.context_sectors == 0:
+        changes.setdefault("context_source", "none")
+    return changes
+
+
 def train_job(args: argparse.Namespace):
     """The ``model.train.TrainJob`` a ``reachcast train`` command line asks for."""
     import dataclasses
@@ -121,7 +143,7 @@ def train_job(args: argparse.Namespace):
 
     return TrainJob(
         out=Path(args.out), data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
-        data=dataclasses.replace(DataConfig(), future_steps=args.future_steps),
+        data=dataclasses.replace(DataConfig(), future_steps=args.future_steps, context_sectors=args.context_sectors),
         codec=CodecConfig(hierarchical=not args.plain_vq),
         policy=PolicyConfig(denoiser=args.denoiser, d_model=args.d_model, n_layers=args.n_layers,
                             prediction=args.prediction, history_dropout=args.history_dropout),
@@ -129,7 +151,7 @@ def train_job(args: argparse.Namespace):
                           policy_epochs=args.policy_epochs, max_batches_per_epoch=args.max_batches,
                           encode_beam=args.beam, val_stride=args.val_stride,
                           **{k: getattr(args, k) for k in RECIPE_FIELDS}),
-        inference_changes=inference_changes(args), stage=args.stage,
+        inference_changes=_inference_changes(args), stage=args.stage,
         synthetic_recordings=args.synthetic_recordings, progress=not args.quiet, build=build_step(args, args.out))
 
 

@@ -34,8 +34,10 @@ def sector_context(
     positions: (T, 2) the agent; heading: (T,) its heading; others: (T, M, 2) other pedestrians at the
     same steps, NaN where absent.
     """
-    sector, near = sector_nearness(others - positions[:, None, :], heading[:, None], n_sectors, radius)
     out = np.zeros((positions.shape[0], n_sectors))
+    if n_sectors == 0:  # a model without social context
+        return out
+    sector, near = sector_nearness(others - positions[:, None, :], heading[:, None], n_sectors, radius)
     t_idx = np.broadcast_to(np.arange(positions.shape[0])[:, None], sector.shape)
     np.maximum.at(out, (t_idx, sector), near)
     return out
