@@ -29,6 +29,7 @@ from model.checkpoint import (
 )
 from model.codec.haq import HAQCodec
 from model.config import (
+    DATA_ADDED_KEYS,
     INFERENCE_ADDED_KEYS,
     CodecConfig,
     DataConfig,
@@ -113,13 +114,14 @@ def save_model(path: str | Path, data_cfg: DataConfig, codec: HAQCodec, policy: 
 def config_of(manifest: dict[str, Any], key: str, cls, path: str | Path):
     """The frozen config ``cls`` stored under ``configs[key]``; CheckpointError if absent or bad.
 
-    An inference config written before one of ``INFERENCE_ADDED_KEYS`` existed reads that key as the value
-    that is what the bundle did then; every other missing key is an error.
+    An inference or data config written before one of ``INFERENCE_ADDED_KEYS`` / ``DATA_ADDED_KEYS`` existed
+    reads that key as the value that is what the bundle did then; every other missing key is an error.
     """
+    added = {InferenceConfig: INFERENCE_ADDED_KEYS, DataConfig: DATA_ADDED_KEYS}.get(cls)
     try:
         data = manifest["configs"][key]
-        if cls is InferenceConfig and isinstance(data, dict):
-            data = {**INFERENCE_ADDED_KEYS, **data}
+        if added and isinstance(data, dict):
+            data = {**added, **data}
         return from_dict(cls, data)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {path}: bad or missing config {key!r} ({err})") from None

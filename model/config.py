@@ -53,9 +53,23 @@ class DataConfig:
     context_radius: float = 4.0  # meters; neighbours farther away are not seen
     stationary_speed: float = 0.1  # m/s below which an agent has no heading of its own
     history_keep: int = 8  # history points the reachability checks read (raised to chunk_steps + 1)
+    context_kind: str = "sectors"  # "sectors": nearness per sector; "tracks": the nearest neighbours' motion
+    context_neighbors: int = 4  # neighbours a "tracks" context describes, nearest first
+
+    def __post_init__(self):
+        problems = [_choice("context_kind", self.context_kind, CONTEXT_KINDS)]
+        for name, low in (("context_sectors", 0), ("context_neighbors", 0)):
+            value = getattr(self, name)
+            if not _is_int(value) or value < low:
+                problems.append(f"{name} must be an integer >= {low}, got {value!r}")
+        problems = [p for p in problems if p]
+        if problems:
+            raise ValueError("DataConfig: " + "; ".join(problems))
 
     @property
     def context_dim(self) -> int:
+        if self.context_kind == "tracks":
+            return TRACK_FEATURES * self.context_neighbors
         return self.context_sectors
 
 
@@ -147,6 +161,11 @@ class TrainConfig:
             raise ValueError("train config: " + "; ".join(problems))
 
 
+CONTEXT_KINDS = ("sectors", "tracks")
+TRACK_FEATURES = 5  # per neighbour of a "tracks" context: offset (2), relative velocity (2), presence (1)
+# Data keys added to format 2 after bundles were written with it, and the value that is what those bundles
+# did (frozen here, not today's default): a manifest without such a key reads as that value.
+DATA_ADDED_KEYS: dict[str, Any] = {"context_kind": "sectors", "context_neighbors": 4}
 TRAIN_CONTEXTS = ("recording", "request")
 SELECT_BY = ("val_loss", "val_min_ade")
 LR_SCHEDULES = ("cosine", "constant")

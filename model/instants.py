@@ -20,7 +20,7 @@ import numpy as np
 from model.config import DataConfig
 from model.data.reader import Recording
 from model.data.windows import Windows, concat_windows
-from model.scene import neighbor_context
+from model.scene import scene_context
 
 
 @dataclass(frozen=True)
@@ -83,13 +83,13 @@ def request_windows(recordings: list[Recording], dc: DataConfig) -> Windows:
     """Training windows (futures of ``min_future_steps`` .. ``future_steps``) with the service's context.
 
     The history context of each window comes from the agents a tracker would send at its last observed
-    step (``neighbor_context`` over that instant's histories); the future context is zero (the policy
+    step (``scene_context`` over that instant's histories); the future context is zero (the policy
     reads only the history's).
     """
     obs, fut = dc.obs_steps, dc.future_steps
     parts = []
     for inst in instants(recordings, obs, dc.min_history, fut, min_future=dc.min_future_steps):
-        ctx = neighbor_context(inst.histories, dc.context_sectors, dc.context_radius, dc.stationary_speed * dc.dt)
+        ctx = scene_context(inst.histories, dc, dc.stationary_speed * dc.dt)
         context = np.zeros((len(inst.scored), obs + fut, dc.context_dim))
         context[:, :obs] = np.stack([ctx[k] for k in inst.scored])
         parts.append(Windows(np.stack([inst.histories[k] for k in inst.scored]), inst.futures, inst.future_len,

@@ -10,7 +10,7 @@ import numpy as np
 
 from model.codec.chunking import indices_by_length
 from model.config import DataConfig
-from model.data.context import sector_nearness
+from model.data.context import backward_velocity, sector_nearness, track_slots
 from model.diffusion.history import feature_dim, history_features
 from model.frames import headings
 
@@ -49,6 +49,31 @@ def neighbor_context(histories: list[np.ndarray], n_sectors: int, radius: float,
     return [out[i, t - len(h):] for i, h in enumerate(histories)]
 
 
+def neighbor_tracks(histories: list[np.ndarray], k: int, radius: float, min_step: float) -> list[np.ndarray]:
+    """"tracks" context (T_i, k * TRACK_FEATURES) of every agent, from the other agents of the same scene.
+
+    The same as ``tracks_context`` of each agent against ``aligned_others``, for all pairs at once.
+    """
+    a, t = len(histories), max(len(h) for h in histories)
+    pos = np.full((a, t, 2), np.nan)  # histories aligned at their last step, NaN before their first
+    head = np.zeros((a, t))
+    for i, h in enumerate(histories):
+        pos[i, t - len(h):] = h
+        head[i, t - len(h):] = headings(h, min_step)
+    vel = backward_velocity(pos)
+    rel = (pos[None, :] - pos[:, None]).transpose(0, 2, 1, 3)  # (agent i, T, other j, 2)
+    rel_vel = (vel[None, :] - np.nan_to_num(vel)[:, None]).transpose(0, 2, 1, 3)
+    out = track_slots(rel, rel_vel, head, k, radius)  # oneself sits at a zero offset: never in a slot
+    return [out[i, t - len(h):] for i, h in enumerate(histories)]
+
+
+def scene_context(histories: list[np.ndarray], dc: DataConfig, min_step: float) -> list[np.ndarray]:
+    """Social context (T_i, dc.context_dim) of every agent of one scene, of the kind ``dc`` names."""
+    if dc.context_kind == "tracks":
+        return neighbor_tracks(histories, dc.context_neighbors, dc.context_radius, min_step)
+    return neighbor_context(histories, dc.context_sectors, dc.context_radius, min_step)
+
+
 def scene_features(histories: list[np.ndarray], contexts: list[np.ndarray] | None, context_source: str,
                    dc: DataConfig, min_step: float) -> np.ndarray:
     """Policy features ``(A, obs_steps, feature_dim(context_dim))`` of the agents of one scene.
@@ -58,7 +83,7 @@ def scene_features(histories: list[np.ndarray], contexts: list[np.ndarray] | Non
     zero otherwise ("none", or "caller" without arrays). Histories of one length are featurised together.
     """
     if contexts is None and context_source == "neighbors":
-        contexts = neighbor_context(histories, dc.context_sectors, dc.context_radius, min_step)
+        contexts = scene_context(histories, dc, min_step)
     out = np.empty((len(histories), dc.obs_steps, feature_dim(dc.context_dim)))
     for idx in indices_by_length(histories):
         ctx = None if contexts is None else np.stack([contexts[i] for i in idx])

@@ -24,7 +24,8 @@ from model.config import InferenceConfig, from_dict, to_dict
 FORMAT1_CONFIG_DEFAULTS: dict[str, dict[str, Any]] = {
     "data": {"dt": 0.4, "obs_steps": 8, "future_steps": 24, "min_future_steps": 12, "min_history": 2,
              "context_sectors": 8, "context_radius": 4.0, "stationary_speed": 0.1,
-             "history_keep": 8},  # format 1 hard-coded the 8 history points the reachability checks read
+             "history_keep": 8,  # format 1 hard-coded the 8 history points the reachability checks read
+             "context_kind": "sectors", "context_neighbors": 4},  # format 1 knew only the sector context
     "codec": {"chunk_steps": 4, "codebook_size": 256, "code_dim": 128, "top_codebook_size": 64, "hidden": 256,
               "beta": 1.0, "hierarchical": True, "scale_floor": 0.12, "context_dim": 8, "ema_decay": 0.99,
               "dead_code_threshold": 0.03},

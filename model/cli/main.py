@@ -51,6 +51,11 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--context-sectors", type=_non_negative_int, default=DataConfig().context_sectors,
                    help="angular sectors of the social context (0: no social context; the codec then has no "
                    "top level and callers send histories only)")
+    p.add_argument("--context-kind", choices=("sectors", "tracks"), default=DataConfig().context_kind,
+                   help="social context: nearness per angular sector, or the nearest neighbours' offsets and "
+                   "relative velocities")
+    p.add_argument("--context-neighbors", type=_non_negative_int, default=DataConfig().context_neighbors,
+                   help="neighbours a 'tracks' context describes, nearest first")
     p.add_argument("--synthetic-recordings", type=int, default=TrainJob.synthetic_recordings,
                    help="recordings of synthetic walkers without --data-dir")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
@@ -125,25 +130,33 @@ def _non_negative_float(text: str) -> float:
     return value
 
 
-def _inference_changes(args: argparse.Namespace) -> dict:
+def _data_config(args: argparse.Namespace):
+    import dataclasses
+
+    from model.config import DataConfig
+
+    return dataclasses.replace(DataConfig(), future_steps=args.future_steps, context_sectors=args.context_sectors,
+                               context_kind=args.context_kind, context_neighbors=args.context_neighbors)
+
+
+def _inference_changes(args: argparse.Namespace, dc) -> dict:
     """The command line's inference settings; a model without social context reads none from its callers."""
     changes = inference_changes(args)
-    if args.context_sectors == 0:
+    if dc.context_dim == 0:
         changes.setdefault("context_source", "none")
     return changes
 
 
 def train_job(args: argparse.Namespace):
     """The ``model.train.TrainJob`` a ``reachcast train`` command line asks for."""
-    import dataclasses
     from pathlib import Path
 
-    from model.config import CodecConfig, DataConfig, PolicyConfig, TrainConfig
+    from model.config import CodecConfig, PolicyConfig, TrainConfig
     from model.train import TrainJob
 
+    dc = _data_config(args)
     return TrainJob(
-        out=Path(args.out), data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
-        data=dataclasses.replace(DataConfig(), future_steps=args.future_steps, context_sectors=args.context_sectors),
+        out=Path(args.out), data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene, data=dc,
         codec=CodecConfig(hierarchical=not args.plain_vq),
         policy=PolicyConfig(denoiser=args.denoiser, d_model=args.d_model, n_layers=args.n_layers,
                             prediction=args.prediction, history_dropout=args.history_dropout),
@@ -151,7 +164,7 @@ def train_job(args: argparse.Namespace):
                           policy_epochs=args.policy_epochs, max_batches_per_epoch=args.max_batches,
                           encode_beam=args.beam, val_stride=args.val_stride,
                           **{k: getattr(args, k) for k in RECIPE_FIELDS}),
-        inference_changes=_inference_changes(args), stage=args.stage,
+        inference_changes=_inference_changes(args, dc), stage=args.stage,
         synthetic_recordings=args.synthetic_recordings, progress=not args.quiet, build=build_step(args, args.out))
 
 

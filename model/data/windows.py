@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.config import DataConfig
-from model.data.context import sector_context
+from model.data.context import sector_context, tracks_context
 from model.data.reader import Recording
 from model.frames import headings
 
@@ -59,8 +59,14 @@ def track_context(rec: Recording, cfg: DataConfig) -> list[np.ndarray]:
     for j, track in enumerate(rec.tracks):
         steps = slice(track.start_step, track.start_step + len(track.positions))
         others = np.delete(dense[steps], j, axis=1)
-        out.append(sector_context(track.positions, headings(track.positions, min_step), others,
-                                  cfg.context_sectors, cfg.context_radius))
+        heading = headings(track.positions, min_step)
+        if cfg.context_kind == "tracks":
+            before = (np.delete(dense[track.start_step - 1], j, axis=0) if track.start_step
+                      else np.full((others.shape[1], 2), np.nan))
+            out.append(tracks_context(track.positions, heading, others, before, cfg.context_neighbors,
+                                      cfg.context_radius))
+        else:
+            out.append(sector_context(track.positions, heading, others, cfg.context_sectors, cfg.context_radius))
     return out
 
 

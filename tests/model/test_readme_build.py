@@ -13,7 +13,7 @@ from pathlib import Path
 
 from model.cli.main import build_parser, train_job
 from model.cli.settings import inference_changes
-from model.config import INFERENCE_ADDED_KEYS, InferenceConfig, ReachConfig, TrainConfig, to_dict
+from model.config import DATA_ADDED_KEYS, INFERENCE_ADDED_KEYS, InferenceConfig, ReachConfig, TrainConfig, to_dict
 from model.forecaster import DEFAULT_CHECKPOINT
 from model.train import bundle_name, job_configs
 
@@ -47,8 +47,9 @@ def test_readme_build_commands_reproduce_the_shipped_manifest():
     reach = dataclasses.replace(ReachConfig(), v_max=tuple(sorted(brs_args.v_max)))
     shipped = json.loads((DEFAULT_CHECKPOINT / "manifest.json").read_text())
     configs = {"data": dc, "codec": cc, "policy": pc, "reach": reach, "inference": inference}
-    # An inference key added after the shipped build reads as what the bundle did (model.bundle.config_of).
-    read = dict(shipped["configs"], inference={**INFERENCE_ADDED_KEYS, **shipped["configs"]["inference"]})
+    # Inference and data keys added after the shipped build read as what the bundle did (model.bundle.config_of).
+    read = dict(shipped["configs"], inference={**INFERENCE_ADDED_KEYS, **shipped["configs"]["inference"]},
+                data={**DATA_ADDED_KEYS, **shipped["configs"]["data"]})
     assert read == _as_json({k: to_dict(v) for k, v in configs.items()})
     train = _as_json(to_dict(job.train))
     # Recipe options added after the shipped build are absent from its manifest; their defaults are the recipe

@@ -1,4 +1,5 @@
-"""A model without social context (``--context-sectors 0``), and the "none" context source."""
+"""The social-context options of training: none (``--context-sectors 0``), sectors, neighbours' tracks; and the
+"none" context source."""
 
 import json
 
@@ -67,3 +68,35 @@ def test_the_train_command_refuses_a_negative_sector_count(tmp_path, capsys):
     assert exit_info.value.code == 2
     assert "--context-sectors: must be >= 0, got -1" in capsys.readouterr().err
     assert not (tmp_path / "b").exists()
+
+
+def test_a_tracks_context_model_trains_records_its_width_and_reads_its_neighbours(tmp_path):
+    from model.cli.main import main
+
+    out = tmp_path / "tracks"
+    assert main(["train", "--out", str(out), "--synthetic-recordings", "8", "--codec-epochs", "1",
+                 "--policy-epochs", "1", "--max-batches", "5", "--context-kind", "tracks", "--context-neighbors",
+                 "3", "--threads", "1", "--quiet"]) == 0
+    configs = json.loads((out / "manifest.json").read_text())["configs"]
+    assert configs["data"]["context_kind"] == "tracks" and configs["data"]["context_neighbors"] == 3
+    assert configs["codec"]["context_dim"] == configs["policy"]["context_dim"] == 15
+    fc = Forecaster.load(out)
+    assert fc.context_source == "neighbors"
+    agents = [_walker(0.0), _walker([1.0, 0.5])]
+    feats = scene_features(agents, None, fc.context_source, fc.data_cfg, MIN_STEP)
+    assert feats.shape == (2, 8, 4 + 15 + 1)
+    np.testing.assert_allclose(feats[0, -1, 4:9], [1.0, 0.5, 0.0, 0.0, 1.0], atol=1e-9)  # ahead, to the left
+    req = SceneRequest(histories=agents, num_samples=4, num_tokens=3, guidance_scale=0.0, seed=0)
+    assert fc.forecast([req])[0].trajectories.shape == (2, 4, 12, 2)
+
+
+def test_data_config_refuses_bad_context_settings_and_older_bundles_read_as_sectors():
+    from model.bundle import config_of
+
+    with pytest.raises(ValueError, match="context_kind must be one of"):
+        DataConfig(context_kind="graph")
+    with pytest.raises(ValueError, match="context_neighbors must be an integer >= 0"):
+        DataConfig(context_kind="tracks", context_neighbors=-2)
+    older = {k: v for k, v in DataConfig().__dict__.items() if k not in ("context_kind", "context_neighbors")}
+    read = config_of({"configs": {"data": older}}, "data", DataConfig, "old")
+    assert read.context_kind == "sectors" and read.context_dim == 8
