@@ -154,6 +154,13 @@ ROWS = (
         ddim_steps=5, noise_scale=1.45),
     Row("noctx_ns145", "new recipe without social context (full), DDIM-5, start noise x1.45", "folds_noctx", 1.0,
         f"{_NEW} --context-sectors 0", ddim_steps=5, noise_scale=1.45),
+    Row("tracks_ns145", "new recipe, the 4 nearest neighbours' tracks as context (full), DDIM-5, start noise x1.45",
+        "folds_tracks", 1.0, f"{_NEW} --context-kind tracks --context-neighbors 4", ddim_steps=5, noise_scale=1.45),
+    Row("new_s1_ns145", "new recipe, training seed 1 (full), DDIM-5, start noise x1.45", "folds_new_s1", 1.0,
+        f"{_NEW} --seed 1", ddim_steps=5, noise_scale=1.45),
+    Row("tracks_s1_ns145", "new recipe, the 4 nearest neighbours' tracks as context, training seed 1 (full), DDIM-5, "
+        "start noise x1.45", "folds_tracks_s1", 1.0, f"{_NEW} --context-kind tracks --context-neighbors 4 --seed 1",
+        ddim_steps=5, noise_scale=1.45),
     Row("new_scale20_ns16", "new recipe + speed scaling x[1/2, 2] (full), DDIM-5, start noise x1.6 (chosen on val)",
         "folds_scale20", 1.0, _NEW_SCALE.replace("{scale}", "2.0"), ddim_steps=5, noise_scale=1.6),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
