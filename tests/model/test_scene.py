@@ -15,14 +15,20 @@ def _reference(histories, n_sectors=8, radius=4.0, min_step=0.04):
             for i, h in enumerate(histories)]
 
 
-def test_neighbor_context_equals_the_per_agent_definition():
-    rng = np.random.default_rng(0)
-    for trial in range(40):
-        n = int(rng.integers(1, 9))
+def _random_scenes(seed, count=40, most=8):
+    """Scenes of 1..most random walkers of 2..9 points; every fourth has two agents at the same spot."""
+    rng = np.random.default_rng(seed)
+    for trial in range(count):
+        n = int(rng.integers(1, most + 1))
         hists = [np.cumsum(rng.normal(0, 0.4, (int(rng.integers(2, 10)), 2)), 0) + rng.uniform(-3, 3, 2)
                  for _ in range(n)]
         if n > 1 and trial % 4 == 0:
-            hists[1] = hists[0].copy()  # two agents at the same spot: no bearing, no contribution
+            hists[1] = hists[0].copy()  # same spot: no bearing, and neither counts for the other
+        yield hists
+
+
+def test_neighbor_context_equals_the_per_agent_definition():
+    for hists in _random_scenes(0):
         got = neighbor_context(hists, 8, 4.0, 0.04)
         for g, r, h in zip(got, _reference(hists), hists):
             assert g.shape == (len(h), 8)
@@ -50,13 +56,7 @@ def _tracks_reference(histories, i, k, radius=4.0, min_step=0.04):
 
 
 def test_neighbor_tracks_equal_the_per_agent_definition():
-    rng = np.random.default_rng(1)
-    for trial in range(40):
-        n = int(rng.integers(1, 8))
-        hists = [np.cumsum(rng.normal(0, 0.4, (int(rng.integers(2, 10)), 2)), 0) + rng.uniform(-3, 3, 2)
-                 for _ in range(n)]
-        if n > 1 and trial % 4 == 0:
-            hists[1] = hists[0].copy()  # two agents at the same spot: neither fills a slot of the other
+    for hists in _random_scenes(1, most=7):
         got = neighbor_tracks(hists, 3, 4.0, 0.04)
         for i, (g, h) in enumerate(zip(got, hists)):
             assert g.shape == (len(h), 3 * TRACK_FEATURES)
