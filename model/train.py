@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.bundle import BuildStep, LoadedModel, build_history, check_inference, load_model, save_model
-from model.checkpoint import software_version
+from model.bundle import BuildStep, LoadedModel, build_history, check_inference, config_of, load_model, save_model
+from model.checkpoint import read_manifest, software_version
 from model.codec.chunking import ChunkGeometry
 from model.codec.haq import HAQCodec
 from model.codec.train import roundtrip, train_codec
@@ -139,10 +139,25 @@ def job_configs(job: TrainJob) -> tuple[DataConfig, CodecConfig, PolicyConfig]:
     return dc, cc, pc
 
 
+def check_kept_data_config(job: TrainJob) -> None:
+    """ValueError unless ``job.data`` is the data config of the bundle whose codec a policy-only job keeps.
+
+    The codec was trained on that config's windows and context; a policy on other ones would not match it.
+    """
+    kept = config_of(read_manifest(job.out), "data", DataConfig, job.out)
+    changed = [f"{f.name} {getattr(kept, f.name)!r} -> {getattr(job.data, f.name)!r}"
+               for f in dataclasses.fields(DataConfig) if getattr(kept, f.name) != getattr(job.data, f.name)]
+    if changed:
+        raise ValueError(f"--stage policy keeps the codec of {job.out}, so its data settings must stay as they are; "
+                         f"this command changes {', '.join(changed)} (give the options the bundle was trained with)")
+
+
 def run_training(job: TrainJob) -> Path:
     """Train what ``job.stage`` asks for and write the bundle to ``job.out``; returns its path."""
     torch.manual_seed(job.train.seed)
     t0 = time.time()
+    if job.stage == "policy":
+        check_kept_data_config(job)
     recordings = job_recordings(job)
     train, val, policy_train, policy_val, provenance = job_windows(job, recordings)
     dc, cc, pc = job_configs(job)

@@ -100,3 +100,20 @@ def test_data_config_refuses_bad_context_settings_and_older_bundles_read_as_sect
     older = {k: v for k, v in DataConfig().__dict__.items() if k not in ("context_kind", "context_neighbors")}
     read = config_of({"configs": {"data": older}}, "data", DataConfig, "old")
     assert read.context_kind == "sectors" and read.context_dim == 8
+
+
+def test_a_policy_only_retrain_keeps_the_bundle_s_context_or_refuses(no_context_checkpoint, tmp_path, capsys):
+    import shutil
+
+    from model.cli.main import main
+
+    out = tmp_path / "copy"
+    shutil.copytree(no_context_checkpoint, out)
+    before = (out / "manifest.json").read_text()
+    common = ["train", "--out", str(out), "--stage", "policy", "--synthetic-recordings", "8", "--policy-epochs", "1",
+              "--max-batches", "5", "--threads", "1", "--quiet"]
+    assert main(common) == 2  # the default 8 sectors would not match the codec trained without context
+    assert "changes context_sectors 0 -> 8" in capsys.readouterr().err
+    assert (out / "manifest.json").read_text() == before
+    assert main([*common, "--context-sectors", "0"]) == 0
+    assert json.loads((out / "manifest.json").read_text())["configs"]["data"]["context_sectors"] == 0
