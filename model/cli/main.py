@@ -16,7 +16,7 @@ from model.cli.settings import add_inference_args, build_step, inference_changes
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
-    from model.config import DataConfig, PolicyConfig, TrainConfig
+    from model.config import CONTEXT_KINDS, DataConfig, PolicyConfig, TrainConfig
     from model.train import TrainJob
 
     p = sub.add_parser("train", help="train the codec and the policy into a checkpoint bundle",
@@ -50,8 +50,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    help="longest training future (steps)")
     p.add_argument("--context-sectors", type=_non_negative_int, default=DataConfig().context_sectors,
                    help="angular sectors of the social context (0: no social context; the codec then has no "
-                   "top level and callers send histories only)")
-    p.add_argument("--context-kind", choices=("sectors", "tracks"), default=DataConfig().context_kind,
+                   "top level, and agents sent together do not affect each other)")
+    p.add_argument("--context-kind", choices=CONTEXT_KINDS, default=DataConfig().context_kind,
                    help="social context: nearness per angular sector, or the nearest neighbours' offsets and "
                    "relative velocities")
     p.add_argument("--context-neighbors", type=_non_negative_int, default=DataConfig().context_neighbors,
@@ -131,6 +131,7 @@ def _non_negative_float(text: str) -> float:
 
 
 def _data_config(args: argparse.Namespace):
+    """The DataConfig a ``reachcast train`` command line asks for (the other fields keep their defaults)."""
     import dataclasses
 
     from model.config import DataConfig
