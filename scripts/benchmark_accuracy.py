@@ -161,6 +161,11 @@ ROWS = (
     Row("tracks_s1_ns145", "new recipe, the 4 nearest neighbours' tracks as context, training seed 1 (full), DDIM-5, "
         "start noise x1.45", "folds_tracks_s1", 1.0, f"{_NEW} --context-kind tracks --context-neighbors 4 --seed 1",
         ddim_steps=5, noise_scale=1.45),
+    Row("new_s2_ns145", "new recipe, training seed 2 (full), DDIM-5, start noise x1.45", "folds_new_s2", 1.0,
+        f"{_NEW} --seed 2", ddim_steps=5, noise_scale=1.45),
+    Row("tracks_s2_ns145", "new recipe, the 4 nearest neighbours' tracks as context, training seed 2 (full), DDIM-5, "
+        "start noise x1.45", "folds_tracks_s2", 1.0, f"{_NEW} --context-kind tracks --context-neighbors 4 --seed 2",
+        ddim_steps=5, noise_scale=1.45),
     Row("new_scale20_ns16", "new recipe + speed scaling x[1/2, 2] (full), DDIM-5, start noise x1.6 (chosen on val)",
         "folds_scale20", 1.0, _NEW_SCALE.replace("{scale}", "2.0"), ddim_steps=5, noise_scale=1.6),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
