@@ -26,6 +26,26 @@ def aligned_others(histories: list[np.ndarray], i: int) -> np.ndarray:
     return out
 
 
+def _aligned_scene(histories: list[np.ndarray], min_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``(A, T, 2)`` and headings ``(A, T)`` of a scene's agents aligned at their last step.
+
+    T is the longest history; a shorter one is NaN (position) and 0 (heading) before its first point.
+    """
+    t = max(len(h) for h in histories)
+    pos = np.full((len(histories), t, 2), np.nan)
+    head = np.zeros((len(histories), t))
+    for i, h in enumerate(histories):
+        pos[i, t - len(h):] = h
+        head[i, t - len(h):] = headings(h, min_step)
+    return pos, head
+
+
+def _per_agent(aligned: np.ndarray, histories: list[np.ndarray]) -> list[np.ndarray]:
+    """Each agent's own steps ``(T_i, ...)`` of an array ``(A, T, ...)`` aligned as ``_aligned_scene``'s."""
+    t = aligned.shape[1]
+    return [aligned[i, t - len(h):] for i, h in enumerate(histories)]
+
+
 def neighbor_context(histories: list[np.ndarray], n_sectors: int, radius: float, min_step: float) -> list[np.ndarray]:
     """Social context (T_i, n_sectors) of every agent, from the other agents of the same scene.
 
@@ -35,18 +55,13 @@ def neighbor_context(histories: list[np.ndarray], n_sectors: int, radius: float,
     a = len(histories)
     if a == 1 or n_sectors == 0:
         return [np.zeros((len(h), n_sectors)) for h in histories]
-    t = max(len(h) for h in histories)
-    pos = np.full((a, t, 2), np.nan)  # histories aligned at their last step, NaN before their first
-    head = np.zeros((a, t))
-    for i, h in enumerate(histories):
-        pos[i, t - len(h):] = h
-        head[i, t - len(h):] = headings(h, min_step)
+    pos, head = _aligned_scene(histories, min_step)
     rel = pos[None, :, :, :] - pos[:, None, :, :]  # (agent i, other j, T, 2)
     sector, near = sector_nearness(rel, head[:, None, :], n_sectors, radius)  # (i, j, T)
     near[np.arange(a), np.arange(a)] = 0.0  # never oneself (a zero offset already is not counted)
     onehot = sector[..., None] == np.arange(n_sectors)  # (i, j, T, S)
     out = np.where(onehot, near[..., None], 0.0).max(axis=1)  # (i, T, S)
-    return [out[i, t - len(h):] for i, h in enumerate(histories)]
+    return _per_agent(out, histories)
 
 
 def neighbor_tracks(histories: list[np.ndarray], k: int, radius: float, min_step: float) -> list[np.ndarray]:
@@ -54,17 +69,12 @@ def neighbor_tracks(histories: list[np.ndarray], k: int, radius: float, min_step
 
     The same as ``tracks_context`` of each agent against ``aligned_others``, for all pairs at once.
     """
-    a, t = len(histories), max(len(h) for h in histories)
-    pos = np.full((a, t, 2), np.nan)  # histories aligned at their last step, NaN before their first
-    head = np.zeros((a, t))
-    for i, h in enumerate(histories):
-        pos[i, t - len(h):] = h
-        head[i, t - len(h):] = headings(h, min_step)
+    pos, head = _aligned_scene(histories, min_step)
     vel = backward_velocity(pos)
     rel = (pos[None, :] - pos[:, None]).transpose(0, 2, 1, 3)  # (agent i, T, other j, 2)
     rel_vel = (vel[None, :] - np.nan_to_num(vel)[:, None]).transpose(0, 2, 1, 3)
     out = track_slots(rel, rel_vel, head, k, radius)  # oneself sits at a zero offset: never in a slot
-    return [out[i, t - len(h):] for i, h in enumerate(histories)]
+    return _per_agent(out, histories)
 
 
 def scene_context(histories: list[np.ndarray], dc: DataConfig, min_step: float) -> list[np.ndarray]:
