@@ -1,4 +1,4 @@
-"""Model bundles: the codec, the policy and (optionally) the reachable sets, saved as one checkpoint.
+"""Model bundles: the codec, the policy and (optionally) the reachable sets and a set generator, as one checkpoint.
 
 ``save_model`` writes the configs (the ``InferenceConfig`` among them) and statistics into the manifest and
 the tensors into ``weights.safetensors`` (codec.*, policy.*); ``load_model`` rebuilds everything from the
@@ -40,8 +40,10 @@ from model.config import (
     to_dict,
 )
 from model.diffusion.policy import ActionPolicy
+from model.set_generator import SET_GENERATOR_ADDED_KEYS, SetGenerator, SetGeneratorConfig
 
 REACH_FILE = "reach.safetensors"
+SET_GENERATOR_FILE = "set_generator.safetensors"  # the best-of-K set generator's weights, when one is attached
 BUNDLE_TOKEN = "<bundle>"  # stands for the bundle's own directory in a recorded command line
 
 
@@ -86,6 +88,7 @@ class LoadedModel:
     reach_cfg: ReachConfig | None
     reach_tensors: dict[str, torch.Tensor] | None
     inference: InferenceConfig
+    set_generator: SetGenerator | None = None  # the best-of-K set generator, when one was attached
 
     @property
     def identity(self) -> str:
@@ -114,10 +117,12 @@ def save_model(path: str | Path, data_cfg: DataConfig, codec: HAQCodec, policy: 
 def config_of(manifest: dict[str, Any], key: str, cls, path: str | Path):
     """The frozen config ``cls`` stored under ``configs[key]``; CheckpointError if absent or bad.
 
-    An inference or data config written before one of ``INFERENCE_ADDED_KEYS`` / ``DATA_ADDED_KEYS`` existed
+    An inference, data or set-generator config written before one of ``INFERENCE_ADDED_KEYS`` / ``DATA_ADDED_KEYS``
+    / ``SET_GENERATOR_ADDED_KEYS`` existed
     reads that key as the value that is what the bundle did then; every other missing key is an error.
     """
-    added = {InferenceConfig: INFERENCE_ADDED_KEYS, DataConfig: DATA_ADDED_KEYS}.get(cls)
+    added = {InferenceConfig: INFERENCE_ADDED_KEYS, DataConfig: DATA_ADDED_KEYS,
+             SetGeneratorConfig: SET_GENERATOR_ADDED_KEYS}.get(cls)
     try:
         data = manifest["configs"][key]
         if added and isinstance(data, dict):
@@ -125,6 +130,13 @@ def config_of(manifest: dict[str, Any], key: str, cls, path: str | Path):
         return from_dict(cls, data)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {path}: bad or missing config {key!r} ({err})") from None
+
+
+def check_generator(inference: InferenceConfig, configs: dict[str, Any], path: str | Path) -> None:
+    """CheckpointError when the inference config names the set generator and the bundle has none."""
+    if inference.generator == "set" and "set_generator" not in configs:
+        raise CheckpointError(f"checkpoint {path}: inference generator 'set' needs a set generator in the bundle "
+                              f"(reachcast attach-set-generator); this one has none")
 
 
 def check_inference(inference: InferenceConfig, pc: PolicyConfig, path: str | Path) -> None:
@@ -169,7 +181,13 @@ def load_model(path: str | Path) -> LoadedModel:
     if REACH_FILE in manifest["files"]:
         reach_cfg = config_of(manifest, "reach", ReachConfig, path)
         reach_tensors = load_tensors(path, manifest, REACH_FILE)
-    return LoadedModel(path, manifest, data_cfg, codec, policy, reach_cfg, reach_tensors, inference)
+    check_generator(inference, manifest["configs"], path)
+    set_generator = None
+    if "set_generator" in manifest["configs"]:
+        set_generator = SetGenerator(config_of(manifest, "set_generator", SetGeneratorConfig, path))
+        _load_state(set_generator, load_tensors(path, manifest, SET_GENERATOR_FILE), "set generator", path)
+        set_generator.eval()
+    return LoadedModel(path, manifest, data_cfg, codec, policy, reach_cfg, reach_tensors, inference, set_generator)
 
 
 def _updated_inference(manifest: dict[str, Any], changes: dict[str, Any], path: str | Path) -> dict[str, Any]:
@@ -181,6 +199,7 @@ def _updated_inference(manifest: dict[str, Any], changes: dict[str, Any], path: 
     inference = dataclasses.replace(current, **changes)
     if "policy" in manifest["configs"]:
         check_inference(inference, config_of(manifest, "policy", PolicyConfig, path), path)
+    check_generator(inference, manifest["configs"], path)
     return to_dict(inference)
 
 
@@ -212,3 +231,31 @@ def add_reach(path: str | Path, reach_cfg: ReachConfig, cache: dict[str, Any], c
         metrics["train_seconds"] = dict(metrics.get("train_seconds", {}), reach=solve_seconds)
         body["metrics"] = metrics
     return rewrite_bundle(path, body, files={REACH_FILE: tensors})
+
+
+def attach_set_generator(path: str | Path, model: SetGenerator, codec_state: dict[str, torch.Tensor],
+                         metrics: dict[str, Any], changes: dict[str, Any] | None = None,
+                         step: BuildStep | None = None, out: str | Path | None = None) -> Path:
+    """Rewrite bundle ``path`` (to ``out``, default in place) with the set generator ``model``
+    (``set_generator.safetensors``).
+
+    ``codec_state`` is the codec the set generator was trained over: it must be this bundle's, tensor for tensor,
+    since the draws are served as this codec's tokens. ``metrics`` go into ``metrics.set_generator``; ``changes``
+    updates the inference config at the same time (for example ``generator="set"``).
+    """
+    loaded = load_model(path)
+    if model.cfg.context_dim != loaded.data_cfg.context_dim or model.cfg.obs_steps != loaded.data_cfg.obs_steps:
+        raise ValueError(f"the set generator reads {model.cfg.obs_steps} steps of {model.cfg.context_dim} context "
+                         f"values; bundle {path} has {loaded.data_cfg.obs_steps} of {loaded.data_cfg.context_dim}")
+    if loaded.policy is not None and model.cfg.max_steps < loaded.policy.cfg.max_tokens * loaded.codec.cfg.chunk_steps:
+        raise ValueError(f"the set generator draws {model.cfg.max_steps} steps, fewer than the policy's "
+                         f"{loaded.policy.cfg.max_tokens} tokens of {loaded.codec.cfg.chunk_steps} steps")
+    own = loaded.codec.state_dict()
+    if own.keys() != codec_state.keys() or any(not torch.equal(own[k], codec_state[k]) for k in own):
+        raise ValueError(f"the set generator was trained over another codec than the one of bundle {path}")
+    manifest = loaded.manifest
+    configs = dict(manifest["configs"], set_generator=to_dict(model.cfg))
+    inference = _updated_inference(dict(manifest, configs=configs), changes or {}, path)
+    body = dict(manifest, configs=dict(configs, inference=inference), build=build_history(manifest, step),
+                metrics=dict(manifest.get("metrics", {}), set_generator=metrics))
+    return rewrite_bundle(path, body, out, files={SET_GENERATOR_FILE: dict(model.state_dict())})

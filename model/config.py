@@ -181,7 +181,11 @@ PRECISIONS = ("fp32", "bf16")  # the network's arithmetic at serving time (model
 FINAL_TOKENS = ("threshold", "sample")
 # Inference keys added to format 2 after bundles were written with it, and the value that is what those
 # bundles did (frozen here, not today's default): a manifest without such a key reads as that value.
-INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0, "compile_guidance": False}
+INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0, "compile_guidance": False,
+                                        "generator": "policy"}
+# What draws a forecast's samples: the token diffusion policy (the paper; guided by the reachable sets), or the
+# bundle's best-of-K set generator (model.set_generator; one network pass per draw, no guidance).
+GENERATORS = ("policy", "set")
 # How representatives are chosen when a request draws more than it returns (model.representatives); "none",
 # the value of bundles written before there was a choice, means the first method, k-medoids.
 SELECTIONS = ("none", *REPRESENTATIVE_SELECTIONS)
@@ -220,6 +224,10 @@ class InferenceConfig:
     # Std of the start noise A_K (1: the model's prior N(0, I)): a sampler temperature. Chosen on the val split
     # (scripts/select_sampler_setting.py), never on a test scene.
     noise_scale: float = 1.0
+    # What draws the samples (GENERATORS): "set" needs a bundle with a set generator (reachcast
+    # attach-set-generator), which then draws every unguided request's samples (its noise z scaled by
+    # noise_scale); it cannot guide, so a request with guidance_scale > 0 still gets the guided policy.
+    generator: str = "policy"
 
     def __post_init__(self):
         problems = list(_inference_problems(self))
@@ -274,8 +282,11 @@ def _inference_problems(c: InferenceConfig):
         _choice("soft_decode", c.soft_decode, SOFT_DECODES),
         _choice("context_source", c.context_source, CONTEXT_SOURCES),
         _choice("precision", c.precision, PRECISIONS), _choice("selection", c.selection, SELECTIONS),
-        _choice("final_tokens", c.final_tokens, FINAL_TOKENS),
+        _choice("final_tokens", c.final_tokens, FINAL_TOKENS), _choice("generator", c.generator, GENERATORS),
     ]
+    if c.generator == "set" and c.default_guidance_scale != 0:
+        checks.append(f"default_guidance_scale must be 0 with generator 'set' (the set generator draws only "
+                      f"unguided requests), got {c.default_guidance_scale!r}")
     if not _is_int(c.steps) or c.steps < 0:
         checks.append(f"steps must be an integer >= 0, got {c.steps!r}")
     elif c.sampler == "ddpm" and c.steps != 0:

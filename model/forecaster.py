@@ -18,12 +18,14 @@ import torch
 
 from model.bundle import load_model
 from model.codec.chunking import ChunkGeometry, decode_from, encode_search, start_frames
+from model.codec.haq import HAQCodec
 from model.diffusion.bits import bit2int
 from model.diffusion.inference import InferencePolicy, runnable_precision
 from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
 from model.info import ModelInfo, bundle_info
 from model.representatives import SELECTION, select, selection_method
 from model.scene import scene_features
+from model.set_generator import SetGenerator, draw_tokens, set_noise
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default"
 logger = logging.getLogger("reachcast.model")
@@ -107,7 +109,44 @@ def check_request(req: SceneRequest, max_tokens: int, min_history: int, can_guid
             raise ValueError(f"each history must be (T >= {min_history}, 2) finite points")
 
 
-class Forecaster:
+class CodecCalls:
+    """``decode`` and ``encode`` over a codec's decoded code table: what /v1/decode and /v1/encode call.
+
+    Every forecaster that answers in the codec's tokens (ours, the set generator) has them; it holds
+    ``codec``, ``table`` ((codebook_size, chunk_steps, 2) decoded chunks), ``geo`` and ``encode_beam``.
+    """
+
+    codec: HAQCodec
+    table: np.ndarray
+    geo: ChunkGeometry
+    encode_beam: int
+
+    def decode(self, histories: list[np.ndarray], tokens: list[np.ndarray]) -> list[np.ndarray]:
+        """World-frame futures (k_i * chunk_steps, 2) of token sequences (k_i,) after each history."""
+        out = []
+        for h, t in zip(histories, tokens):
+            t = np.asarray(t, dtype=np.int64)
+            if t.ndim != 1 or (t.size and (t.min() < 0 or t.max() >= self.codec.cfg.codebook_size)):
+                raise ValueError(f"tokens must be integers in [0, {self.codec.cfg.codebook_size})")
+            out.append(decode_from(start_frames([h], self.geo), t[None], self.table, self.geo)[0])
+        return out
+
+    def encode(self, items: list[EncodeItem]) -> list[EncodeResult]:
+        """Tokens of true futures (closed-loop search encoding), their reconstruction and its error."""
+        out = []
+        c = self.geo.chunk_steps
+        for it in items:
+            if len(it.future) % c:
+                raise ValueError(f"future length must be a multiple of chunk_steps={c}")
+            tok = encode_search(it.history[None], it.future[None], self.table, self.geo, beam=self.encode_beam)[0]
+            rec = self.decode([it.history], [tok])[0]
+            dist = np.linalg.norm(rec - it.future, axis=-1)
+            out.append(EncodeResult(tok, rec, float(dist.mean()) if dist.size else 0.0,
+                                    float(dist[-1]) if dist.size else 0.0))
+        return out
+
+
+class Forecaster(CodecCalls):
     def __init__(self, loaded, reach=None):
         self.model = loaded
         self.data_cfg = loaded.data_cfg
@@ -206,17 +245,31 @@ class Forecaster:
 
     @torch.inference_mode()
     def forecast(self, requests: list[SceneRequest]) -> list[SceneForecast]:
-        """Forecast several scenes at once; requests with the same num_tokens share one network batch."""
+        """Forecast several scenes at once; requests with the same num_tokens share one network batch.
+
+        With ``inference.generator`` "set", the set generator draws the samples of unguided requests
+        (guidance_scale 0, the default then); a request that asks for guidance gets the guided policy.
+        """
         requests = [with_default_draw(r, self.inference.default_draw) for r in requests]
         results: list[SceneForecast | None] = [None] * len(requests)
-        by_tokens: dict[int, list[int]] = {}
+        groups: dict[tuple[int, bool], list[int]] = {}
         for i, req in enumerate(requests):
             self._check(req)
-            by_tokens.setdefault(req.num_tokens, []).append(i)
-        for tau, idx in by_tokens.items():
-            for i, res in zip(idx, self._forecast_group([requests[i] for i in idx], tau)):
+            groups.setdefault((req.num_tokens, self._drawn_by_set(req)), []).append(i)
+        for (tau, by_set), idx in groups.items():
+            group = [requests[i] for i in idx]
+            answers = self._set_forecast_group(group, tau) if by_set else self._forecast_group(group, tau)
+            for i, res in zip(idx, answers):
                 results[i] = res
         return results  # type: ignore[return-value]
+
+    @property
+    def set_generator(self) -> SetGenerator | None:
+        """The set generator that draws unguided requests' samples, or None when the policy draws them all."""
+        return self.model.set_generator if self.inference.generator == "set" else None
+
+    def _drawn_by_set(self, req: SceneRequest) -> bool:
+        return self.set_generator is not None and req.guidance_scale == 0
 
     def _check(self, req: SceneRequest) -> None:
         check_request(req, self.policy.cfg.max_tokens, self.data_cfg.min_history, self.reach is not None)
@@ -251,7 +304,24 @@ class Forecaster:
         plan = GuidancePlan.of(self.inference)
         noise = SampleNoise.cat(noises).with_start_scale(self.inference.noise_scale)
         bits = reverse_sample(net, cond, noise, scale, hook, guided, self.ddim_steps, plan)
-        tokens = bit2int(bits).numpy()
+        return self._answer(reqs, counts, hists, frame, rows, bit2int(bits).numpy())
+
+    def _set_forecast_group(self, reqs: list[SceneRequest], tau: int) -> list[SceneForecast]:
+        """The forecasts of requests whose samples the set generator draws (each from its request's seed)."""
+        model, hists, counts, tokens = self.set_generator, [], [], []
+        for req in reqs:
+            gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
+            z = set_noise(gen, len(req.histories), req.drawn, model.cfg.noise_dim, self.inference.noise_scale)
+            tokens.append(draw_tokens(model, self._features(req), z, req.histories, tau, self.table, self.geo,
+                                      self.encode_beam))
+            hists.extend(h for h in req.histories for _ in range(req.drawn))
+            counts.append((len(req.histories), req.drawn))
+        rows = self.reach.history_rows(hists) if self.reach is not None else None
+        return self._answer(reqs, counts, hists, start_frames(hists, self.geo), rows, np.concatenate(tokens))
+
+    def _answer(self, reqs: list[SceneRequest], counts: list[tuple[int, int]], hists: list[np.ndarray],
+                frame: tuple[np.ndarray, np.ndarray, np.ndarray], rows, tokens: np.ndarray) -> list[SceneForecast]:
+        """Decode the sampled tokens (R, tau) of every request's rows, score their feasibility, split per request."""
         traj = decode_from(frame, tokens, self.table, self.geo)
         feas = self.reach.feasibility(rows, traj) if rows is not None else None
         out, start, selection = [], 0, selection_method(self.inference.selection)
@@ -265,28 +335,3 @@ class Forecaster:
     def feasibility(self, histories: list[np.ndarray], futures: np.ndarray) -> np.ndarray | None:
         """Hard reachability feasibility (B,) of futures (B, H, 2); None when the bundle has no reachable sets."""
         return None if self.reach is None else self.reach.feasibility(histories, futures)
-
-    # -- codec ------------------------------------------------------------------------------------
-    def decode(self, histories: list[np.ndarray], tokens: list[np.ndarray]) -> list[np.ndarray]:
-        """World-frame futures (k_i * chunk_steps, 2) of token sequences (k_i,) after each history."""
-        out = []
-        for h, t in zip(histories, tokens):
-            t = np.asarray(t, dtype=np.int64)
-            if t.ndim != 1 or (t.size and (t.min() < 0 or t.max() >= self.codec.cfg.codebook_size)):
-                raise ValueError(f"tokens must be integers in [0, {self.codec.cfg.codebook_size})")
-            out.append(decode_from(start_frames([h], self.geo), t[None], self.table, self.geo)[0])
-        return out
-
-    def encode(self, items: list[EncodeItem]) -> list[EncodeResult]:
-        """Tokens of true futures (closed-loop search encoding), their reconstruction and its error."""
-        out = []
-        c = self.geo.chunk_steps
-        for it in items:
-            if len(it.future) % c:
-                raise ValueError(f"future length must be a multiple of chunk_steps={c}")
-            tok = encode_search(it.history[None], it.future[None], self.table, self.geo, beam=self.encode_beam)[0]
-            rec = self.decode([it.history], [tok])[0]
-            dist = np.linalg.norm(rec - it.future, axis=-1)
-            out.append(EncodeResult(tok, rec, float(dist.mean()) if dist.size else 0.0,
-                                    float(dist[-1]) if dist.size else 0.0))
-        return out

@@ -1,7 +1,8 @@
 """``load_forecaster``: any checkpoint directory, ours or a baseline's, in one call.
 
 The manifest's ``"kind"`` picks the class: absent means our model (``Forecaster.load``);
-"diffusion-bc" and "autoregressive" are the baselines of ``model.baselines``.
+"diffusion-bc" and "autoregressive" are the baselines of ``model.baselines``, "set-generator" its best-of-K
+set generator.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from pathlib import Path
 
 from model.checkpoint import CheckpointError, read_manifest
 
-KINDS = ("diffusion-bc", "autoregressive")
+KINDS = ("diffusion-bc", "autoregressive", "set-generator")
 
 
 def load_forecaster(path: str | Path | None = None):
@@ -32,4 +33,8 @@ def load_forecaster(path: str | Path | None = None):
         from model.baselines.forecasters import AutoregressiveForecaster
 
         return AutoregressiveForecaster.load(path)
+    if kind == "set-generator":
+        from model.baselines.forecasters import SetGeneratorForecaster
+
+        return SetGeneratorForecaster.load(path)
     raise CheckpointError(f"checkpoint {path}: unknown kind {kind!r}; expected none (reachcast) or one of {KINDS}")

@@ -93,6 +93,20 @@ _BASELINE_NEW = (_BASELINE.replace("/folds/", "/folds_new/")
                  + " --train-context request --augment-copies 1 --ema-decay 0.995")
 _AR_NEW = _BASELINE_NEW.replace("{kind}", "autoregressive")
 _DBC_NEW = _BASELINE_NEW.replace("{kind}", "diffusion-bc")
+# The best-of-K set generator (model.set_generator) over the codec and context of the new recipe's fold, trained
+# with the new recipe's windows (12 full passes, epoch by its best-of-K val loss), then attached to a copy of that
+# fold's bundle and switched on (--generator set): the fold then serves as the shipped model does.
+_SET_TRAIN = ("{py} -m model.cli.main train-baseline --kind set-generator --codec-from {root}/folds_new/{scene} "
+              "--data-dir {data} --scene {scene} --out {root}/folds_setgen{suffix}/{scene} --epochs 12 --max-batches 0 "
+              "--batch-size 256 --train-context request --augment-copies 1 --threads {threads} --quiet{options}")
+_SET_ATTACH = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds_new/{scene} {fold}.tmp && {py} -m "
+               "model.cli.main attach-set-generator --checkpoint {fold}.tmp --from {root}/folds_setgen{suffix}/{scene} "
+               "--generator set && mv {fold}.tmp {fold}")
+
+
+def _set_generator(suffix: str = "", options: str = "") -> str:
+    """Training command of a set-generator row: train (into folds_setgen<suffix>), then attach to a fold copy."""
+    return (_SET_TRAIN + " && " + _SET_ATTACH).replace("{suffix}", suffix).replace("{options}", options)
 
 
 @dataclass(frozen=True)
@@ -168,6 +182,8 @@ ROWS = (
         ddim_steps=5, noise_scale=1.45),
     Row("new_scale20_ns16", "new recipe + speed scaling x[1/2, 2] (full), DDIM-5, start noise x1.6 (chosen on val)",
         "folds_scale20", 1.0, _NEW_SCALE.replace("{scale}", "2.0"), ddim_steps=5, noise_scale=1.6),
+    Row("set_new", "best-of-K set generator (20 draws), new recipe's codec, context and windows", "folds_new_set",
+        0.0, _set_generator()),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),
     Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),

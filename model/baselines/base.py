@@ -18,6 +18,7 @@ from model.codec.chunking import ChunkGeometry
 from model.config import DataConfig
 from model.forecaster import SceneForecast, SceneRequest, check_request, scene_forecast, with_default_draw
 from model.info import ModelInfo, bundle_info
+from model.representatives import selection_method
 from model.scene import scene_features
 
 
@@ -86,7 +87,8 @@ class BaselineForecaster:
         hists = [h for h in req.histories for _ in range(req.drawn)]  # agent-major rows
         gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
         traj, tokens = self._sample(req, self.features(req).repeat_interleave(req.drawn, 0), hists, gen)
-        return scene_forecast(traj, tokens, self.feasibility(hists, traj), req)
+        return scene_forecast(traj, tokens, self.feasibility(hists, traj), req,
+                              selection_method(self.inference.selection))
 
     def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
                 gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:

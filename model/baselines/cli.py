@@ -7,11 +7,14 @@ import argparse
 from model.cli.help import DefaultsHelpFormatter
 from model.config import TRAIN_CONTEXTS
 
+KINDS = ("diffusion-bc", "autoregressive", "set-generator")  # model.baselines.train.KINDS, without its imports
+
 
 def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train-baseline", help="train a baseline forecaster (diffusion-bc or autoregressive)",
+    p = sub.add_parser("train-baseline", help="train a baseline forecaster (diffusion-bc, autoregressive) or the "
+                       "best-of-K set generator",
                        formatter_class=DefaultsHelpFormatter)
-    p.add_argument("--kind", required=True, choices=("diffusion-bc", "autoregressive"), help="which baseline")
+    p.add_argument("--kind", required=True, choices=KINDS, help="which model")
     p.add_argument("--codec-from", required=True,
                    help="bundle giving the codec (autoregressive), the data config and the reachable sets")
     p.add_argument("--data-dir", help="ETH/UCY root (<scene>/<split>/*.txt); omit for synthetic walkers")
@@ -23,6 +26,8 @@ def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batches", type=int, default=400, help="batches per epoch at most (0: all)")
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate")
     p.add_argument("--d-model", type=int, default=128, help="width of the history encoding and the network")
+    p.add_argument("--draws", type=int, default=20,
+                   help="set-generator: draws per training window, of which the nearest learns (the K of best-of-K)")
     p.add_argument("--beam", type=int, default=0,
                    help="closed-loop encoding beam of the autoregressive targets (0: the bundle's)")
     p.add_argument("--val-stride", type=int, default=2, help="use every n-th validation window")
@@ -36,29 +41,39 @@ def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_train_baseline)
 
 
-def run_train_baseline(args: argparse.Namespace) -> int:
+def baseline_job(args: argparse.Namespace):
+    """The ``BaselineJob`` a ``train-baseline`` command line asks for (ValueError for a bad option)."""
     from pathlib import Path
 
     from model.baselines.autoregressive import ARConfig
     from model.baselines.diffusion_bc import DiffusionBCConfig
-    from model.baselines.train import BaselineJob, BaselineTrainConfig, run_baseline_training
+    from model.baselines.train import BaselineJob, BaselineTrainConfig
     from model.bundle import command_step
+    from model.set_generator import SetGeneratorConfig
 
-    if args.threads < 0 or args.val_stride < 1 or args.max_batches < 0 or args.beam < 0 or args.d_model < 1:
-        raise ValueError("--threads, --max-batches and --beam must be >= 0; --val-stride and --d-model >= 1")
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
-    job = BaselineJob(
+    if args.threads < 0 or args.val_stride < 1 or args.max_batches < 0 or args.beam < 0 or args.d_model < 1 \
+            or args.draws < 1:
+        raise ValueError("--threads, --max-batches and --beam must be >= 0; --val-stride, --d-model and --draws >= 1")
+    return BaselineJob(
         kind=args.kind, out=Path(args.out), codec_from=Path(args.codec_from),
         data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
         diffusion=DiffusionBCConfig(d_model=args.d_model), autoregressive=ARConfig(d_model=args.d_model),
+        set_generator=SetGeneratorConfig(d_model=args.d_model, draws=args.draws),
         train=BaselineTrainConfig(seed=args.seed, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                                   max_batches_per_epoch=args.max_batches, train_context=args.train_context,
                                   augment_copies=args.augment_copies, ema_decay=args.ema_decay),
         encode_beam=args.beam, val_stride=args.val_stride, progress=not args.quiet,
         build=command_step(args.argv, args.out))
+
+
+def run_train_baseline(args: argparse.Namespace) -> int:
+    from model.baselines.train import run_baseline_training
+
+    job = baseline_job(args)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     path = run_baseline_training(job)
     print(f"{args.kind} checkpoint written to {path}")
     return 0

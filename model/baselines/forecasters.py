@@ -1,4 +1,4 @@
-"""The two baseline forecasters, loaded from their checkpoints (``model.baselines.store``)."""
+"""The baseline forecasters and the set generator's, loaded from their checkpoints (``model.baselines.store``)."""
 
 from __future__ import annotations
 
@@ -19,8 +19,10 @@ from model.codec.chunking import ChunkGeometry, decode_from, start_frames
 from model.codec.haq import HAQCodec
 from model.config import CodecConfig
 from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
-from model.forecaster import SceneRequest
+from model.forecaster import CodecCalls, SceneRequest
 from model.info import ModelInfo
+from model.set_generator import KIND as SET_KIND
+from model.set_generator import SetGenerator, SetGeneratorConfig, draw_tokens, set_noise
 
 
 class DiffusionBCForecaster(BaselineForecaster):
@@ -107,4 +109,55 @@ class AutoregressiveForecaster(BaselineForecaster):
                 gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
         gumbel = draw_gumbel(gen, len(hists), req.num_tokens, self.model.cfg.codebook_size)
         tokens = self.model.sample(self.model.encode_history(feats), gumbel).numpy()
+        return decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo), tokens
+
+
+class SetGeneratorForecaster(BaselineForecaster, CodecCalls):
+    """The best-of-K set generator (``model.baselines.set_generator``); its draws are returned as codec tokens.
+
+    Each draw is encoded by the codec's closed-loop search (``inference.encode_beam``) and decoded, so a
+    trajectory is exactly ``decode`` of its tokens. ``inference.noise_scale`` scales z (1: as trained).
+    No guidance: a draw has no reverse steps to guide, so ``guidance_scale > 0`` is refused. ``encode`` and
+    ``decode`` are the codec's, as for our Forecaster, so the service serves this model as it serves ours.
+    """
+
+    kind = SET_KIND
+    can_guide = False
+
+    def __init__(self, model: SetGenerator, codec: HAQCodec, loaded):
+        dc, cc = loaded.data_cfg, codec.cfg
+        geo = ChunkGeometry(cc.chunk_steps, cc.scale_floor, dc.stationary_speed * dc.dt)
+        super().__init__(dc, geo, model.cfg.max_steps // cc.chunk_steps, loaded, reach_runtime(loaded, cc.chunk_steps))
+        self.model, self.codec = model, codec
+        self.table = codec.code_table().double().numpy()
+
+    @property
+    def encode_beam(self) -> int:
+        return self.inference.encode_beam
+
+    @classmethod
+    def load(cls, path: str | Path) -> SetGeneratorForecaster:
+        loaded = load_baseline(path, SET_KIND)
+        model = SetGenerator(loaded.config("set_generator", SetGeneratorConfig))
+        codec = HAQCodec(loaded.config("codec", CodecConfig))
+        return cls(loaded.load_into(model, "model"), loaded.load_into(codec, "codec"), loaded)
+
+    def save(self, path: str | Path) -> Path:
+        """Write this model again as a checkpoint (same configs, weights, reachable sets and metadata)."""
+        configs = {"set_generator": self.model.cfg, "codec": self.codec.cfg}
+        return save_baseline(path, self.kind, self.data_cfg, configs, {"model": self.model, "codec": self.codec},
+                             self.saved_info(), self.inference, self.saved_reach())
+
+    @property
+    def info(self) -> ModelInfo:
+        return replace(super().info, default_guidance_scale=0.0)  # nothing to guide
+
+    def _model_info(self) -> dict[str, Any]:
+        return {"codebook_size": self.codec.cfg.codebook_size}
+
+    def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
+                gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+        z = set_noise(gen, len(req.histories), req.drawn, self.model.cfg.noise_dim, self.inference.noise_scale)
+        tokens = draw_tokens(self.model, feats[::req.drawn], z, req.histories, req.num_tokens, self.table, self.geo,
+                             self.inference.encode_beam)  # feats repeat each agent's once per draw
         return decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo), tokens

@@ -28,10 +28,12 @@ from model.config import DataConfig, TrainConfig, to_dict
 from model.data.windows import Windows
 from model.diffusion.history import window_features
 from model.diffusion.train import window_tokens
+from model.set_generator import KIND as SET_KIND
+from model.set_generator import SetGenerator, SetGeneratorConfig, future_local
 from model.train import TrainJob, geometry, job_windows
 from model.training_loop import FitPlan, Split, fit
 
-KINDS = (DBC_KIND, AR_KIND)
+KINDS = (DBC_KIND, AR_KIND, SET_KIND)
 
 
 @dataclass(frozen=True)
@@ -56,13 +58,14 @@ class BaselineTrainConfig:
 
 @dataclass(frozen=True)
 class BaselineJob:
-    kind: str  # "diffusion-bc" or "autoregressive"
+    kind: str  # one of KINDS
     out: Path
     codec_from: Path  # bundle giving the data config, the codec, the encode beam and the reachable sets
     data_dir: Path | None = None  # None: synthetic walkers (tests, smoke runs)
     scene: str = "all"
     diffusion: DiffusionBCConfig = DiffusionBCConfig()
     autoregressive: ARConfig = ARConfig()
+    set_generator: SetGeneratorConfig = SetGeneratorConfig()
     train: BaselineTrainConfig = BaselineTrainConfig()
     encode_beam: int = 0  # closed-loop encoding beam of the AR targets (0: the bundle's, as its policy used)
     val_stride: int = 1  # use every n-th validation window (speed)
@@ -121,6 +124,32 @@ def train_autoregressive(job: BaselineJob, source: LoadedModel, train: Windows, 
         {"model": model, "codec": codec}
 
 
+def set_generator_config(cfg: SetGeneratorConfig, dc: DataConfig, chunk_steps: int) -> SetGeneratorConfig:
+    """The set generator's config as trained on a bundle: its history, context and horizon follow the bundle's."""
+    max_steps = (dc.future_steps // chunk_steps) * chunk_steps
+    return dataclasses.replace(cfg, obs_steps=dc.obs_steps, context_dim=dc.context_dim, chunk_steps=chunk_steps,
+                               max_steps=max_steps, horizons=tuple(h for h in cfg.horizons if h <= max_steps))
+
+
+def train_set_generator(job: BaselineJob, source: LoadedModel, train: Windows, val: Windows):
+    """A trained ``SetGenerator`` (the epoch of lowest best-of-K validation loss), its metrics and configs."""
+    dc, codec = source.data_cfg, source.codec
+    cfg = set_generator_config(job.set_generator, dc, codec.cfg.chunk_steps)
+
+    def split(w: Windows) -> Split:
+        future, mask = future_local(w, cfg.max_steps, dc.stationary_speed * dc.dt)
+        return Split(window_features(w, dc), torch.as_tensor(future, dtype=torch.float32), torch.as_tensor(mask))
+
+    model = SetGenerator(cfg)
+    tr = split(train)
+    model.history.normalizer.fit(torch.as_tensor(tr.feats, dtype=torch.float32))
+    metrics = _fit(model, tr, split(val), job.train, dc.min_history, SET_KIND, job.progress)
+    return model, metrics, {"set_generator": cfg, "codec": codec.cfg}, {"model": model, "codec": codec}
+
+
+TRAINERS = {DBC_KIND: train_diffusion_bc, AR_KIND: train_autoregressive, SET_KIND: train_set_generator}
+
+
 def run_baseline_training(job: BaselineJob) -> Path:
     """Train the baseline ``job.kind`` and write its checkpoint to ``job.out``; returns its path."""
     if job.kind not in KINDS:
@@ -135,7 +164,7 @@ def run_baseline_training(job: BaselineJob) -> Path:
         synthetic_recordings=job.synthetic_recordings, progress=job.progress))
     if not len(train) or not len(val):
         raise ValueError(f"no training or validation windows (train {len(train)}, val {len(val)})")
-    trainer = train_diffusion_bc if job.kind == DBC_KIND else train_autoregressive
+    trainer = TRAINERS[job.kind]
     torch.manual_seed(job.train.seed)  # before the model is built: the seed fixes its initial weights too
     _, metrics, configs, modules = trainer(job, source, train, val)
     metrics["train_seconds"] = round(time.time() - t0, 1)
@@ -149,8 +178,13 @@ def run_baseline_training(job: BaselineJob) -> Path:
         "build": build_history(None, job.build),
     }
     # The source's serving settings (context source, default tokens, guidance scale...) with Diffusion-BC's own
-    # guidance plan (the source's is tuned for our policy); AR has no guidance.
-    inference = dataclasses.replace(source.inference, **DBC_GUIDANCE_PLAN) if job.kind == DBC_KIND \
-        else dataclasses.replace(source.inference, default_guidance_scale=0.0)
+    # guidance plan (the source's is tuned for our policy); AR and the set generator have no guidance, and the
+    # set generator draws z at the scale it was trained with (the source's noise scale is the policy's).
+    if job.kind == DBC_KIND:
+        inference = dataclasses.replace(source.inference, **DBC_GUIDANCE_PLAN)
+    elif job.kind == SET_KIND:
+        inference = dataclasses.replace(source.inference, default_guidance_scale=0.0, noise_scale=1.0)
+    else:
+        inference = dataclasses.replace(source.inference, default_guidance_scale=0.0)
     reach = None if source.reach_tensors is None else (source.reach_cfg, source.reach_tensors)
     return save_baseline(job.out, job.kind, source.data_cfg, configs, modules, info, inference, reach)

@@ -1,7 +1,7 @@
-"""``reachcast set-inference`` and ``reachcast upgrade-checkpoint``: rewrite a bundle's manifest by command.
+"""``reachcast set-inference``, ``attach-set-generator`` and ``upgrade-checkpoint``: rewrite a bundle by command.
 
-Both copy the tensor files byte for byte, record themselves in the manifest's build list and write a new
-identity hash: the manifest is never edited by hand.
+They copy the tensor files byte for byte (``attach-set-generator`` adds one of its own), record themselves in
+the manifest's build list and write a new identity hash: the manifest is never edited by hand.
 """
 
 from __future__ import annotations
@@ -20,6 +20,16 @@ def add_bundle_tool_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="write the changed bundle here instead, leaving --checkpoint as it is")
     add_inference_args(p)
     p.set_defaults(func=run_set_inference)
+
+    a = sub.add_parser("attach-set-generator", formatter_class=DefaultsHelpFormatter,
+                       help="add a trained set generator to a bundle (train it with train-baseline --kind "
+                       "set-generator --codec-from the bundle)")
+    a.add_argument("--checkpoint", required=True, help="checkpoint directory (rewritten atomically)")
+    a.add_argument("--from", dest="source", required=True,
+                   help="the set-generator checkpoint; it must have been trained over this bundle's codec")
+    a.add_argument("--out", help="write the changed bundle here instead, leaving --checkpoint as it is")
+    add_inference_args(a)
+    a.set_defaults(func=run_attach_set_generator)
 
     u = sub.add_parser("upgrade-checkpoint", help="convert a format-1 bundle to the current format",
                        formatter_class=DefaultsHelpFormatter)
@@ -43,6 +53,23 @@ def run_set_inference(args: argparse.Namespace) -> int:
     own = args.out or args.checkpoint
     path = set_inference(args.checkpoint, changes, build_step(args, own), args.out)
     print(f"inference settings {changes} written to {path}")
+    return 0
+
+
+def run_attach_set_generator(args: argparse.Namespace) -> int:
+    from model.baselines.forecasters import SetGeneratorForecaster
+    from model.bundle import attach_set_generator
+
+    source = SetGeneratorForecaster.load(args.source)
+    m = source.manifest
+    metrics = {**m.get("metrics", {}), "trained_from": {"checkpoint_sha256": source.checkpoint_sha256,
+                                                         "train_config": m.get("train_config", {}),
+                                                         "provenance": m.get("provenance", {})}}
+    changes = inference_changes(args)
+    own = args.out or args.checkpoint
+    path = attach_set_generator(args.checkpoint, source.model, source.codec.state_dict(), metrics, changes,
+                                build_step(args, own), args.out)
+    print(f"set generator of {args.source} attached to {path}" + (f"; inference settings {changes}" if changes else ""))
     return 0
 
 

@@ -17,6 +17,7 @@ from model.bundle import BuildStep, command_step
 from model.config import (
     CONTEXT_SOURCES,
     FINAL_TOKENS,
+    GENERATORS,
     GUIDE_POINTS,
     PRECISIONS,
     SAMPLERS,
@@ -27,7 +28,7 @@ from model.config import (
 
 CHOICES = {"sampler": SAMPLERS, "guide_point": GUIDE_POINTS, "soft_decode": SOFT_DECODES,
            "context_source": CONTEXT_SOURCES, "precision": PRECISIONS, "selection": SELECTIONS,
-           "final_tokens": FINAL_TOKENS}
+           "final_tokens": FINAL_TOKENS, "generator": GENERATORS}
 HELP = {
     "sampler": "ddpm: ancestral over all K steps (the paper); ddim: deterministic, --steps of them",
     "steps": "DDIM steps (1 .. K); 0 means DDPM. Given alone, it also picks the sampler",
@@ -46,7 +47,9 @@ HELP = {
     "default_draw": "samples drawn for a request without draw (0: its num_samples)",
     "selection": "how representatives are chosen when draw > num_samples",
     "final_tokens": "last reverse step: threshold the expected bits, or sample each code from the denoiser",
-    "noise_scale": "std of the sampler's start noise A_K (1: the model's prior N(0, I))",
+    "noise_scale": "std of the sampler's start noise A_K (1: the model's prior N(0, I)); of z for the set generator",
+    "generator": "what draws the samples: the diffusion policy, or the bundle's best-of-K set generator "
+                 "(set: also --default-guidance-scale 0 unless given)",
 }
 
 
@@ -80,6 +83,8 @@ def inference_changes(args: argparse.Namespace) -> dict[str, Any]:
         changes["sampler"] = "ddim" if changes["steps"] else "ddpm"
     if changes.get("sampler") == "ddpm" and "steps" not in changes:
         changes["steps"] = 0
+    if changes.get("generator") == "set" and "default_guidance_scale" not in changes:
+        changes["default_guidance_scale"] = 0.0  # the set generator cannot guide: its default is off
     return changes
 
 

@@ -127,9 +127,14 @@ def encode_search(history: np.ndarray, future: np.ndarray, table: np.ndarray, ge
     item = np.arange(n)  # which item each beam row belongs to
     cost = np.zeros(n)
     seqs = np.zeros((n, 0), np.int64)
+    # |target - code|^2 = |target|^2 - 2 target.code + |code|^2: one matrix product instead of a
+    # (rows, codebook, c, 2) difference array (several times faster for the many rows of a forecast's draws).
+    flat = table.reshape(len(table), -1)
+    code_sq = (flat ** 2).sum(1)
     for j in range(future.shape[1] // c):
-        target = normalise_chunk(future[item, j * c:(j + 1) * c], origin, heading, scale)
-        err = cost[:, None] + ((table[None] - target[:, None]) ** 2).sum((2, 3)) * scale[:, None] ** 2
+        target = normalise_chunk(future[item, j * c:(j + 1) * c], origin, heading, scale).reshape(len(item), -1)
+        sq = np.maximum((target ** 2).sum(1)[:, None] - 2.0 * target @ flat.T + code_sq[None], 0.0)
+        err = cost[:, None] + sq * scale[:, None] ** 2
         rows, toks = _best_per_item(err, item, n, beam)
         item, cost = item[rows], err[rows, toks]
         seqs = np.concatenate([seqs[rows], toks[:, None]], 1)

@@ -1,0 +1,257 @@
+"""The best-of-K set generator: its loss, its training, and serving it from our bundle (real tiny models)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from model.baselines.forecasters import SetGeneratorForecaster
+from model.baselines.train import BaselineJob, BaselineTrainConfig, run_baseline_training
+from model.checkpoint import CheckpointError, read_manifest, rewrite_bundle
+from model.cli.main import main
+from model.codec.chunking import decode_from, encode_search, start_frames
+from model.config import DataConfig, to_dict
+from model.data.synthetic import synthetic_recordings
+from model.data.windows import make_windows
+from model.forecaster import Forecaster, SceneRequest
+from model.loading import load_forecaster
+from model.metrics import constant_velocity, min_ade_fde
+from model.set_generator import RESIDUAL_SCALE, STEP_RESIDUAL_SCALE, SetGenerator, SetGeneratorConfig
+from service.settings import Settings
+from service.testing import LiveServer
+
+TRAIN = BaselineTrainConfig(seed=0, epochs=10, batch_size=64, lr=3e-3, max_batches_per_epoch=30)
+
+
+@pytest.fixture(scope="module")
+def set_checkpoint(tiny_reach_checkpoint, tmp_path_factory) -> Path:
+    """A set generator trained over the tiny bundle's codec (``train-baseline --kind set-generator``)."""
+    torch.set_num_threads(1)
+    return run_baseline_training(BaselineJob(
+        kind="set-generator", out=tmp_path_factory.mktemp("setgen") / "set", codec_from=tiny_reach_checkpoint,
+        progress=False, synthetic_recordings=8, train=TRAIN,
+        set_generator=SetGeneratorConfig(d_model=32, hidden=64, draws=8)))
+
+
+@pytest.fixture(scope="module")
+def attached(tiny_reach_checkpoint, set_checkpoint, tmp_path_factory) -> Path:
+    """The tiny bundle with that set generator attached and serving (``--generator set``)."""
+    out = tmp_path_factory.mktemp("setgen") / "bundle"
+    assert main(["attach-set-generator", "--checkpoint", str(tiny_reach_checkpoint), "--from",
+                 str(set_checkpoint), "--out", str(out), "--generator", "set"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def forecaster(attached) -> Forecaster:
+    return Forecaster.load(attached)
+
+
+def _histories(n: int, seed: int, speed: float = 1.0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    heading = rng.uniform(-np.pi, np.pi, n)
+    step = speed * 0.4 * np.stack([np.cos(heading), np.sin(heading)], -1)
+    return [p0 + step[i] * np.arange(8)[:, None] for i, p0 in enumerate(rng.uniform(-3, 3, (n, 2)))]
+
+
+def test_the_loss_is_the_best_of_k_score_over_the_horizons_each_window_reaches():
+    cfg = SetGeneratorConfig(d_model=8, hidden=16, decoder_layers=1, noise_dim=3, draws=5, horizons=(2, 4), max_steps=4,
+                             obs_steps=3, context_dim=0)
+    model = SetGenerator(cfg)
+    feats = torch.randn(3, 3, 5)
+    future = torch.randn(3, 4, 2)
+    mask = torch.tensor([[True] * 4, [True, True, True, False], [True] * 4])  # window 1 reaches step 2 only
+    loss = model.loss(feats, future, mask, torch.Generator().manual_seed(0))
+    z = torch.randn((3, 5, 3), generator=torch.Generator().manual_seed(0))  # the same draw of noise
+    with torch.no_grad():
+        dist = (model.generate(feats, z) - future[:, None]).norm(dim=-1)  # (window, draw, step)
+    scores = [float((dist[w, :, :h].mean(-1) + dist[w, :, h - 1]).min())
+              for w in range(3) for h in (2, 4) if mask[w, h - 1]]
+    assert len(scores) == 5 and loss.item() == pytest.approx(np.mean(scores), rel=1e-6)
+
+
+def test_speed_scaled_draws_spread_in_step_lengths_above_the_floor():
+    cfg = SetGeneratorConfig(d_model=8, hidden=16, decoder_layers=1, noise_dim=3, max_steps=4, obs_steps=3,
+                             context_dim=0, horizons=(4,))
+    scaled = SetGenerator(cfg)
+    meters = SetGenerator(dataclasses.replace(cfg, speed_scaled=False))
+    meters.load_state_dict(scaled.state_dict())
+    feats = torch.zeros(2, 3, 5)
+    feats[:, -1, 2] = torch.tensor([0.5, 0.05])  # last steps of 0.5 m and 0.05 m (under the 0.12 m floor)
+    z = torch.randn(2, 6, 3)
+    with torch.no_grad():
+        constant = feats[:, -1, 2:4][:, None, None] * torch.arange(1, 5.0)[None, None, :, None]
+        spread_scaled, spread_meters = scaled.generate(feats, z) - constant, meters.generate(feats, z) - constant
+    unit = torch.tensor([0.5, 0.12])[:, None, None, None]
+    torch.testing.assert_close(spread_scaled, spread_meters * unit * STEP_RESIDUAL_SCALE / RESIDUAL_SCALE)
+
+
+def test_set_generators_written_before_speed_scaling_read_as_unscaled():
+    from model.bundle import config_of
+
+    old = {k: v for k, v in to_dict(SetGeneratorConfig()).items() if k not in ("speed_scaled", "step_floor")}
+    cfg = config_of({"configs": {"set_generator": old}}, "set_generator", SetGeneratorConfig, "old")
+    assert cfg.speed_scaled is False and cfg.step_floor == 0.12
+
+
+def test_the_config_refuses_horizons_beyond_its_steps():
+    with pytest.raises(ValueError, match="horizons"):
+        SetGeneratorConfig(horizons=(12, 30), max_steps=24)
+    with pytest.raises(ValueError, match="draws"):
+        SetGeneratorConfig(draws=0)
+
+
+def test_trained_draws_cover_held_out_futures_better_than_constant_velocity(set_checkpoint):
+    fc = load_forecaster(set_checkpoint)
+    assert isinstance(fc, SetGeneratorForecaster) and fc.info.kind == "set-generator"
+    w = make_windows(synthetic_recordings(555, n_recordings=2), DataConfig(future_steps=12, min_future_steps=12))
+    w = w.select(np.arange(0, len(w), 6))
+    out = fc.forecast([SceneRequest(list(w.history), 10, 3, 0.0, 1, contexts=list(w.context[:, :8]))])[0]
+    cv = constant_velocity(w.history, 12)[:, None]
+    ade, fde = min_ade_fde(out.trajectories, w.future)
+    cv_ade, cv_fde = min_ade_fde(cv, w.future)
+    assert ade < 0.8 * cv_ade and fde < 0.8 * cv_fde
+
+
+def test_served_draws_are_decoded_tokens_and_depend_only_on_their_seed(forecaster):
+    a = SceneRequest(_histories(3, 0), 4, 3, 0.0, 11)
+    b = SceneRequest([h[-n:] for h, n in zip(_histories(4, 1), (2, 5, 8, 3))], 6, 2, 0.0, 12)
+    alone = forecaster.forecast([a])[0]
+    together = forecaster.forecast([b, a])
+    np.testing.assert_array_equal(alone.trajectories, together[1].trajectories)
+    np.testing.assert_array_equal(alone.tokens, together[1].tokens)
+    assert together[0].trajectories.shape == (4, 6, 8, 2) and alone.trajectories.shape == (3, 4, 12, 2)
+    for i, h in enumerate(a.histories):  # every trajectory is decode(history, its tokens)
+        decoded = forecaster.decode([h] * 4, list(alone.tokens[i]))
+        np.testing.assert_allclose(np.stack(decoded), alone.trajectories[i], atol=1e-9)
+    assert ((alone.feasibility >= 0) & (alone.feasibility <= 1)).all()
+    other = forecaster.forecast([SceneRequest(a.histories, 4, 3, 0.0, 99)])[0]
+    assert not np.array_equal(other.trajectories, alone.trajectories)
+
+
+def test_the_attached_generator_serves_what_the_set_generator_checkpoint_serves(forecaster, set_checkpoint):
+    req = SceneRequest(_histories(5, 2), 7, 3, 0.0, 3)
+    np.testing.assert_array_equal(forecaster.forecast([req])[0].tokens,
+                                  load_forecaster(set_checkpoint).forecast([req])[0].tokens)
+
+
+def test_representatives_of_set_draws_are_drawn_samples_with_sorted_weights(forecaster):
+    hist = _histories(2, 3)
+    out = forecaster.forecast([SceneRequest(hist, 4, 3, 0.0, 5, draw=40)])[0]
+    np.testing.assert_allclose(out.weights.sum(1), 1.0)
+    assert (np.diff(out.weights, axis=1) <= 0).all()
+    drawn = forecaster.forecast([SceneRequest(hist, 40, 3, 0.0, 5)])[0]  # the same 40 draws (same seed)
+    for a in range(2):
+        for s in range(4):
+            match = (drawn.tokens[a] == out.tokens[a, s]).all(1)
+            assert match.any()  # a representative is one of the draws, tokens and trajectory
+            np.testing.assert_array_equal(drawn.trajectories[a][match][0], out.trajectories[a, s])
+
+
+def test_a_guided_request_gets_the_guided_policy(forecaster, attached, tiny_reach_checkpoint, capsys):
+    # The set generator cannot guide: it draws the unguided requests (the default, scale 0), and a request that
+    # asks for guidance is answered by the bundle's guided policy, as the bundle without the generator answers.
+    assert forecaster.info.default_guidance_scale == 0.0 and forecaster.info.kind == "reachcast"
+    guided = SceneRequest(_histories(3, 6), 5, 3, 1.0, 8)
+    unguided = SceneRequest(_histories(2, 7), 4, 3, 0.0, 9)
+    policy = Forecaster.load(tiny_reach_checkpoint)
+    both = forecaster.forecast([unguided, guided])
+    np.testing.assert_array_equal(both[1].tokens, policy.forecast([guided])[0].tokens)
+    np.testing.assert_array_equal(both[0].tokens, forecaster.forecast([unguided])[0].tokens)
+    assert not np.array_equal(both[0].tokens, policy.forecast([unguided])[0].tokens)  # the generator's draws
+    assert main(["set-inference", "--checkpoint", str(attached), "--default-guidance-scale", "1"]) == 2
+    assert "default_guidance_scale must be 0 with generator 'set'" in capsys.readouterr().err
+
+
+def test_switching_back_to_the_policy_serves_the_policy(attached, tiny_reach_checkpoint, tmp_path):
+    back = tmp_path / "back"
+    assert main(["set-inference", "--checkpoint", str(attached), "--out", str(back), "--generator", "policy",
+                 "--default-guidance-scale", "1"]) == 0
+    req = SceneRequest(_histories(3, 4), 5, 3, 1.0, 8)
+    np.testing.assert_array_equal(Forecaster.load(back).forecast([req])[0].tokens,
+                                  Forecaster.load(tiny_reach_checkpoint).forecast([req])[0].tokens)
+
+
+def test_generator_set_needs_a_set_generator(tiny_reach_checkpoint, tmp_path, capsys):
+    assert main(["set-inference", "--checkpoint", str(tiny_reach_checkpoint), "--out", str(tmp_path / "x"),
+                 "--generator", "set"]) == 2
+    assert "attach-set-generator" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    m = read_manifest(tiny_reach_checkpoint)
+    inference = dict(m["configs"]["inference"], generator="set", default_guidance_scale=0.0)
+    rewrite_bundle(tiny_reach_checkpoint, dict(m, configs=dict(m["configs"], inference=inference)), tmp_path / "odd")
+    with pytest.raises(CheckpointError, match="needs a set generator"):
+        Forecaster.load(tmp_path / "odd")
+
+
+def test_attaching_refuses_a_generator_of_another_codec(set_checkpoint, tmp_path, capsys):
+    from model.train import build_tiny_checkpoint
+
+    other = build_tiny_checkpoint(tmp_path / "other", seed=1)  # another codec
+    assert main(["attach-set-generator", "--checkpoint", str(other), "--from", str(set_checkpoint)]) == 2
+    assert "another codec" in capsys.readouterr().err
+    assert "set_generator" not in read_manifest(other)["configs"]
+
+
+def test_the_attached_bundle_records_the_generator_and_its_training(attached, set_checkpoint):
+    m = json.loads((attached / "manifest.json").read_text())
+    assert "set_generator.safetensors" in m["files"] and m["configs"]["inference"]["generator"] == "set"
+    assert m["configs"]["set_generator"]["draws"] == 8
+    trained = m["metrics"]["set_generator"]
+    assert trained["trained_from"]["checkpoint_sha256"] == read_manifest(set_checkpoint)["bundle_sha256"]
+    assert trained["epochs"] == TRAIN.epochs and trained["train_seconds"] > 0
+    assert m["build"][-1]["argv"][:2] == ["reachcast", "attach-set-generator"]
+
+
+def test_the_cli_trains_a_set_generator_and_refuses_bad_draws(tiny_reach_checkpoint, tmp_path, capsys):
+    base = ["train-baseline", "--kind", "set-generator", "--codec-from", str(tiny_reach_checkpoint), "--quiet",
+            "--out", str(tmp_path / "s")]
+    assert main(base + ["--draws", "0"]) == 2
+    assert "--draws" in capsys.readouterr().err and not (tmp_path / "s").exists()
+    assert main(base + ["--epochs", "1", "--max-batches", "2", "--d-model", "16", "--draws", "4"]) == 0
+    assert json.loads((tmp_path / "s" / "manifest.json").read_text())["configs"]["set_generator"]["draws"] == 4
+
+
+def test_the_matrix_form_search_picks_the_codes_of_the_direct_search(forecaster):
+    # encode_search scores codes by |t|^2 - 2 t.c + |c|^2; the direct difference must give the same greedy codes.
+    rng = np.random.default_rng(0)
+    hist = np.cumsum(rng.normal([0.3, 0.0], 0.05, (50, 8, 2)), 1)
+    fut = hist[:, -1:] + np.cumsum(rng.normal([0.3, 0.0], 0.1, (50, 8, 2)), 1)
+    fc = forecaster
+    tokens = encode_search(hist, fut, fc.table, fc.geo, beam=1)
+    frame = start_frames(list(hist), fc.geo)
+    for j in range(2):  # token j is the nearest code to the truth, placed after the decoded prefix
+        cands = np.concatenate([np.repeat(tokens[:, :j][:, None], len(fc.table), 1),
+                                np.broadcast_to(np.arange(len(fc.table))[None, :, None], (50, len(fc.table), 1))], 2)
+        err = np.stack([((decode_from(frame, cands[:, c], fc.table, fc.geo)[:, 4 * j:] - fut[:, 4 * j:4 * j + 4])
+                         ** 2).sum((1, 2)) for c in range(len(fc.table))], 1)
+        np.testing.assert_array_equal(tokens[:, j], err.argmin(1))
+
+
+def test_the_service_serves_an_attached_set_generator(attached):
+    history = [[0.4 * i, 0.1 * i] for i in range(8)]
+    with LiveServer(Settings(checkpoint=str(attached))) as live:
+        info = httpx.get(live.url + "/v1/model", timeout=30).json()
+        assert info["default_guidance_scale"] == 0.0 and info["checkpoint_sha256"] == read_manifest(attached)[
+            "bundle_sha256"]
+        body = {"agents": [{"id": "a", "history": history}], "num_samples": 3, "seed": 4, "num_tokens": 2}
+        r = httpx.post(live.url + "/v1/forecast", json=body, timeout=60)
+        assert r.status_code == 200, r.text
+        forecast = r.json()["forecasts"][0]
+        decoded = httpx.post(live.url + "/v1/decode", timeout=60, json={"items": [
+            {"history": history, "tokens": t} for t in forecast["tokens"]]}).json()["items"]
+        for sample, item in zip(forecast["trajectories"], decoded):
+            np.testing.assert_allclose(item["trajectory"], sample, atol=1e-4)
+        r = httpx.post(live.url + "/v1/forecast", json=dict(body, guidance_scale=1.0), timeout=60)
+        assert r.status_code == 200, r.text  # answered by the guided policy
+
+
+def test_copying_a_bundle_with_a_set_generator_keeps_it(attached, tmp_path):
+    shutil.copytree(attached, tmp_path / "copy")
+    assert Forecaster.load(tmp_path / "copy").model.set_generator is not None
