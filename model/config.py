@@ -182,7 +182,7 @@ FINAL_TOKENS = ("threshold", "sample")
 # Inference keys added to format 2 after bundles were written with it, and the value that is what those
 # bundles did (frozen here, not today's default): a manifest without such a key reads as that value.
 INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0, "compile_guidance": False,
-                                        "generator": "policy"}
+                                        "generator": "policy", "set_beam": 4}
 # What draws a forecast's samples: the token diffusion policy (the paper; guided by the reachable sets), or the
 # bundle's best-of-K set generator (model.set_generator; one network pass per draw, no guidance).
 GENERATORS = ("policy", "set")
@@ -228,6 +228,9 @@ class InferenceConfig:
     # attach-set-generator), which then draws every unguided request's samples (its noise z scaled by
     # noise_scale); it cannot guide, so a request with guidance_scale > 0 still gets the guided policy.
     generator: str = "policy"
+    # Beam of the closed-loop search that turns the set generator's draws into tokens (encode_beam is
+    # /v1/encode's): 4 gave the minADE of 16 at a third of the time (scripts/results/set_generator/).
+    set_beam: int = 4
 
     def __post_init__(self):
         problems = list(_inference_problems(self))
@@ -301,7 +304,7 @@ def _inference_problems(c: InferenceConfig):
         value = getattr(c, name)
         if not _is_number(value) or not value > 0:
             checks.append(f"{name} must be a finite number > 0, got {value!r}")
-    for name, low in (("encode_beam", 1), ("default_tokens", 1), ("default_draw", 0)):
+    for name, low in (("encode_beam", 1), ("default_tokens", 1), ("default_draw", 0), ("set_beam", 1)):
         value = getattr(c, name)
         if not _is_int(value) or value < low:
             checks.append(f"{name} must be an integer >= {low}, got {value!r}")

@@ -313,7 +313,7 @@ class Forecaster(CodecCalls):
             gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
             z = set_noise(gen, len(req.histories), req.drawn, model.cfg.noise_dim, self.inference.noise_scale)
             tokens.append(draw_tokens(model, self._features(req), z, req.histories, tau, self.table, self.geo,
-                                      self.encode_beam))
+                                      self.inference.set_beam))
             hists.extend(h for h in req.histories for _ in range(req.drawn))
             counts.append((len(req.histories), req.drawn))
         rows = self.reach.history_rows(hists) if self.reach is not None else None

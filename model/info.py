@@ -62,6 +62,10 @@ class ModelInfo:
         'or "fp32" where the CPU has no bf16 matrix kernels'))
     metrics: Mapping[str, Any] = field(metadata=doc(
         "evaluation results recorded in the checkpoint at training time"))
+    generator: str = field(metadata=doc(
+        '"policy": the diffusion policy draws every sample; "set": the best-of-K set generator draws the samples '
+        "of requests with guidance_scale 0 and the guided policy those with guidance_scale > 0; a baseline's: its "
+        "kind"))
 
     @property
     def has_reach(self) -> bool:
@@ -97,4 +101,5 @@ def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: In
         context_source=inference.context_source, denoiser=denoiser, diffusion_steps=diffusion_steps,
         default_guidance_scale=inference.default_guidance_scale if reach is not None else 0.0,
         reachable_sets=reachable_sets(reach), selection=selection_method(inference.selection),
-        default_draw=inference.default_draw, precision=precision, metrics=dict(manifest.get("metrics", {})))
+        default_draw=inference.default_draw, precision=precision, metrics=dict(manifest.get("metrics", {})),
+        generator=inference.generator if kind == "reachcast" else kind)

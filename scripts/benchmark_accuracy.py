@@ -182,8 +182,10 @@ ROWS = (
         ddim_steps=5, noise_scale=1.45),
     Row("new_scale20_ns16", "new recipe + speed scaling x[1/2, 2] (full), DDIM-5, start noise x1.6 (chosen on val)",
         "folds_scale20", 1.0, _NEW_SCALE.replace("{scale}", "2.0"), ddim_steps=5, noise_scale=1.6),
-    Row("set_new", "best-of-K set generator (20 draws), new recipe's codec, context and windows", "folds_new_set",
-        0.0, _set_generator()),
+    Row("set_new", "best-of-K set generator (20 draws), residuals in meters, new recipe's codec, context and "
+        "windows", "folds_new_set", 0.0, _set_generator(options=" --residuals meters")),
+    Row("set_ss", "best-of-K set generator (20 draws), residuals in step lengths, new recipe's codec, context and "
+        "windows", "folds_new_set_ss", 0.0, _set_generator("_ss")),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),
     Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),

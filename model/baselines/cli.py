@@ -28,6 +28,9 @@ def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--d-model", type=int, default=128, help="width of the history encoding and the network")
     p.add_argument("--draws", type=int, default=20,
                    help="set-generator: draws per training window, of which the nearest learns (the K of best-of-K)")
+    p.add_argument("--residuals", choices=("steps", "meters"), default="steps",
+                   help="set-generator: its draws' departures from constant velocity in units of the walker's last "
+                   "step length, or in meters")
     p.add_argument("--beam", type=int, default=0,
                    help="closed-loop encoding beam of the autoregressive targets (0: the bundle's)")
     p.add_argument("--val-stride", type=int, default=2, help="use every n-th validation window")
@@ -58,7 +61,8 @@ def baseline_job(args: argparse.Namespace):
         kind=args.kind, out=Path(args.out), codec_from=Path(args.codec_from),
         data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
         diffusion=DiffusionBCConfig(d_model=args.d_model), autoregressive=ARConfig(d_model=args.d_model),
-        set_generator=SetGeneratorConfig(d_model=args.d_model, draws=args.draws),
+        set_generator=SetGeneratorConfig(d_model=args.d_model, draws=args.draws,
+                                         speed_scaled=args.residuals == "steps"),
         train=BaselineTrainConfig(seed=args.seed, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                                   max_batches_per_epoch=args.max_batches, train_context=args.train_context,
                                   augment_copies=args.augment_copies, ema_decay=args.ema_decay),

@@ -115,7 +115,7 @@ class AutoregressiveForecaster(BaselineForecaster):
 class SetGeneratorForecaster(BaselineForecaster, CodecCalls):
     """The best-of-K set generator (``model.baselines.set_generator``); its draws are returned as codec tokens.
 
-    Each draw is encoded by the codec's closed-loop search (``inference.encode_beam``) and decoded, so a
+    Each draw is encoded by the codec's closed-loop search (``inference.set_beam``) and decoded, so a
     trajectory is exactly ``decode`` of its tokens. ``inference.noise_scale`` scales z (1: as trained).
     No guidance: a draw has no reverse steps to guide, so ``guidance_scale > 0`` is refused. ``encode`` and
     ``decode`` are the codec's, as for our Forecaster, so the service serves this model as it serves ours.
@@ -159,5 +159,5 @@ class SetGeneratorForecaster(BaselineForecaster, CodecCalls):
                 gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
         z = set_noise(gen, len(req.histories), req.drawn, self.model.cfg.noise_dim, self.inference.noise_scale)
         tokens = draw_tokens(self.model, feats[::req.drawn], z, req.histories, req.num_tokens, self.table, self.geo,
-                             self.inference.encode_beam)  # feats repeat each agent's once per draw
+                             self.inference.set_beam)  # feats repeat each agent's once per draw
         return decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo), tokens

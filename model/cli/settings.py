@@ -48,6 +48,7 @@ HELP = {
     "selection": "how representatives are chosen when draw > num_samples",
     "final_tokens": "last reverse step: threshold the expected bits, or sample each code from the denoiser",
     "noise_scale": "std of the sampler's start noise A_K (1: the model's prior N(0, I)); of z for the set generator",
+    "set_beam": "beam of the search that turns the set generator's draws into tokens",
     "generator": "what draws the samples: the diffusion policy, or the bundle's best-of-K set generator "
                  "(set: also --default-guidance-scale 0 unless given)",
 }

@@ -110,7 +110,7 @@ def test_the_config_refuses_horizons_beyond_its_steps():
 
 def test_trained_draws_cover_held_out_futures_better_than_constant_velocity(set_checkpoint):
     fc = load_forecaster(set_checkpoint)
-    assert isinstance(fc, SetGeneratorForecaster) and fc.info.kind == "set-generator"
+    assert isinstance(fc, SetGeneratorForecaster) and fc.info.kind == fc.info.generator == "set-generator"
     w = make_windows(synthetic_recordings(555, n_recordings=2), DataConfig(future_steps=12, min_future_steps=12))
     w = w.select(np.arange(0, len(w), 6))
     out = fc.forecast([SceneRequest(list(w.history), 10, 3, 0.0, 1, contexts=list(w.context[:, :8]))])[0]
@@ -159,6 +159,7 @@ def test_a_guided_request_gets_the_guided_policy(forecaster, attached, tiny_reac
     # The set generator cannot guide: it draws the unguided requests (the default, scale 0), and a request that
     # asks for guidance is answered by the bundle's guided policy, as the bundle without the generator answers.
     assert forecaster.info.default_guidance_scale == 0.0 and forecaster.info.kind == "reachcast"
+    assert forecaster.info.generator == "set" and Forecaster.load(tiny_reach_checkpoint).info.generator == "policy"
     guided = SceneRequest(_histories(3, 6), 5, 3, 1.0, 8)
     unguided = SceneRequest(_histories(2, 7), 4, 3, 0.0, 9)
     policy = Forecaster.load(tiny_reach_checkpoint)
@@ -238,8 +239,8 @@ def test_the_service_serves_an_attached_set_generator(attached):
     history = [[0.4 * i, 0.1 * i] for i in range(8)]
     with LiveServer(Settings(checkpoint=str(attached))) as live:
         info = httpx.get(live.url + "/v1/model", timeout=30).json()
-        assert info["default_guidance_scale"] == 0.0 and info["checkpoint_sha256"] == read_manifest(attached)[
-            "bundle_sha256"]
+        assert info["generator"] == "set" and info["default_guidance_scale"] == 0.0
+        assert info["checkpoint_sha256"] == read_manifest(attached)["bundle_sha256"]
         body = {"agents": [{"id": "a", "history": history}], "num_samples": 3, "seed": 4, "num_tokens": 2}
         r = httpx.post(live.url + "/v1/forecast", json=body, timeout=60)
         assert r.status_code == 200, r.text
