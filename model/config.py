@@ -182,7 +182,7 @@ FINAL_TOKENS = ("threshold", "sample")
 # Inference keys added to format 2 after bundles were written with it, and the value that is what those
 # bundles did (frozen here, not today's default): a manifest without such a key reads as that value.
 INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0, "compile_guidance": False,
-                                        "generator": "policy", "set_beam": 4}
+                                        "generator": "policy", "set_beam": 4, "set_noise_scale": 1.0}
 # What draws a forecast's samples: the token diffusion policy (the paper; guided by the reachable sets), or the
 # bundle's best-of-K set generator (model.set_generator; one network pass per draw, no guidance).
 GENERATORS = ("policy", "set")
@@ -225,12 +225,13 @@ class InferenceConfig:
     # (scripts/select_sampler_setting.py), never on a test scene.
     noise_scale: float = 1.0
     # What draws the samples (GENERATORS): "set" needs a bundle with a set generator (reachcast
-    # attach-set-generator), which then draws every unguided request's samples (its noise z scaled by
-    # noise_scale); it cannot guide, so a request with guidance_scale > 0 still gets the guided policy.
+    # attach-set-generator), which then draws every unguided request's samples; it cannot guide, so a request
+    # with guidance_scale > 0 still gets the guided policy (at noise_scale).
     generator: str = "policy"
     # Beam of the closed-loop search that turns the set generator's draws into tokens (encode_beam is
     # /v1/encode's): 4 gave the minADE of 16 at a third of the time (scripts/results/set_generator/).
     set_beam: int = 4
+    set_noise_scale: float = 1.0  # std of the set generator's noise z (1: as it was trained)
 
     def __post_init__(self):
         problems = list(_inference_problems(self))
@@ -300,7 +301,7 @@ def _inference_problems(c: InferenceConfig):
         checks.append(f"default_guidance_scale must be a finite number >= 0, got {c.default_guidance_scale!r}")
     if not _is_int(c.guide_last_steps) or c.guide_last_steps < 0:
         checks.append(f"guide_last_steps must be an integer >= 0 (0: every step), got {c.guide_last_steps!r}")
-    for name in ("guide_gain", "bit_temperature", "noise_scale"):
+    for name in ("guide_gain", "bit_temperature", "noise_scale", "set_noise_scale"):
         value = getattr(c, name)
         if not _is_number(value) or not value > 0:
             checks.append(f"{name} must be a finite number > 0, got {value!r}")

@@ -311,7 +311,7 @@ class Forecaster(CodecCalls):
         model, hists, counts, tokens = self.set_generator, [], [], []
         for req in reqs:
             gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
-            z = set_noise(gen, len(req.histories), req.drawn, model.cfg.noise_dim, self.inference.noise_scale)
+            z = set_noise(gen, len(req.histories), req.drawn, model.cfg.noise_dim, self.inference.set_noise_scale)
             tokens.append(draw_tokens(model, self._features(req), z, req.histories, tau, self.table, self.geo,
                                       self.inference.set_beam))
             hists.extend(h for h in req.histories for _ in range(req.drawn))

@@ -1,7 +1,8 @@
 """Choose a sampler setting on the val split, never on test: the start-noise scale or the guidance scale.
 
 ``--setting noise_scale`` (default): ``InferenceConfig.noise_scale``, the std of the reverse loop's start
-noise. ``--setting guidance_scale``: the reachability guidance scale s of the request (the bundle's
+noise. ``--setting set_noise_scale``: the std of the set generator's noise z (``generator: "set"`` bundles).
+``--setting guidance_scale``: the reachability guidance scale s of the request (the bundle's
 ``default_guidance_scale``), at the bundle's noise scale or ``--noise-scale``.
 
 Each checkpoint forecasts its own **val** split (the ``*_val.txt`` parts of the recordings it trained on: it
@@ -45,8 +46,10 @@ from model.metrics import min_ade_fde
 from model.reports import provenance
 
 RESULTS = Path(__file__).resolve().parent / "results"
-SETTINGS = {"noise_scale": "start-noise scale", "guidance_scale": "guidance scale"}
-DEFAULT_VALUES = {"noise_scale": [1.0, 1.15, 1.3, 1.45, 1.6], "guidance_scale": [0.0, 0.5, 1.0, 2.0, 3.0]}
+SETTINGS = {"noise_scale": "start-noise scale", "guidance_scale": "guidance scale",
+            "set_noise_scale": "set generator's noise scale"}
+DEFAULT_VALUES = {"noise_scale": [1.0, 1.15, 1.3, 1.45, 1.6], "guidance_scale": [0.0, 0.5, 1.0, 2.0, 3.0],
+                  "set_noise_scale": [0.8, 0.9, 1.0, 1.1, 1.2]}
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -101,8 +104,8 @@ def cell_key(name: str, bundle: str, value: float, seed: int, args: argparse.Nam
 def val_cell(fc, scene: str, value: float, seed: int, args: argparse.Namespace) -> dict:
     """minADE/minFDE@K and sample feasibility of one checkpoint on its val instants at one value and base seed."""
     guidance = None
-    if args.setting == "noise_scale":
-        fc.inference = dataclasses.replace(fc.inference, noise_scale=value)
+    if args.setting in ("noise_scale", "set_noise_scale"):
+        fc.inference = dataclasses.replace(fc.inference, **{args.setting: value})
     else:
         guidance = value
         if args.noise_scale is not None:
@@ -169,7 +172,7 @@ def report(meta: dict, table: dict, names: list[str], args: argparse.Namespace) 
     """The markdown table of every value, per checkpoint and on average, with the chosen one marked."""
     what = SETTINGS[args.setting]
     sampler = f"DDIM-{args.ddim_steps}" if args.ddim_steps else "the bundle's sampler"
-    if args.setting == "noise_scale":
+    if args.setting in ("noise_scale", "set_noise_scale"):
         held = "the bundle's default guidance"
     else:
         held = ("the bundle's start-noise scale" if args.noise_scale is None

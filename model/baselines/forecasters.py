@@ -116,7 +116,7 @@ class SetGeneratorForecaster(BaselineForecaster, CodecCalls):
     """The best-of-K set generator (``model.baselines.set_generator``); its draws are returned as codec tokens.
 
     Each draw is encoded by the codec's closed-loop search (``inference.set_beam``) and decoded, so a
-    trajectory is exactly ``decode`` of its tokens. ``inference.noise_scale`` scales z (1: as trained).
+    trajectory is exactly ``decode`` of its tokens. ``inference.set_noise_scale`` scales z (1: as trained).
     No guidance: a draw has no reverse steps to guide, so ``guidance_scale > 0`` is refused. ``encode`` and
     ``decode`` are the codec's, as for our Forecaster, so the service serves this model as it serves ours.
     """
@@ -157,7 +157,7 @@ class SetGeneratorForecaster(BaselineForecaster, CodecCalls):
 
     def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
                 gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
-        z = set_noise(gen, len(req.histories), req.drawn, self.model.cfg.noise_dim, self.inference.noise_scale)
+        z = set_noise(gen, len(req.histories), req.drawn, self.model.cfg.noise_dim, self.inference.set_noise_scale)
         tokens = draw_tokens(self.model, feats[::req.drawn], z, req.histories, req.num_tokens, self.table, self.geo,
                              self.inference.set_beam)  # feats repeat each agent's once per draw
         return decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo), tokens

@@ -178,12 +178,9 @@ def run_baseline_training(job: BaselineJob) -> Path:
         "build": build_history(None, job.build),
     }
     # The source's serving settings (context source, default tokens, guidance scale...) with Diffusion-BC's own
-    # guidance plan (the source's is tuned for our policy); AR and the set generator have no guidance, and the
-    # set generator draws z at the scale it was trained with (the source's noise scale is the policy's).
+    # guidance plan (the source's is tuned for our policy); AR and the set generator have no guidance.
     if job.kind == DBC_KIND:
         inference = dataclasses.replace(source.inference, **DBC_GUIDANCE_PLAN)
-    elif job.kind == SET_KIND:
-        inference = dataclasses.replace(source.inference, default_guidance_scale=0.0, noise_scale=1.0)
     else:
         inference = dataclasses.replace(source.inference, default_guidance_scale=0.0)
     reach = None if source.reach_tensors is None else (source.reach_cfg, source.reach_tensors)

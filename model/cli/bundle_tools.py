@@ -64,7 +64,8 @@ def run_attach_set_generator(args: argparse.Namespace) -> int:
     m = source.manifest
     metrics = {**m.get("metrics", {}), "trained_from": {"checkpoint_sha256": source.checkpoint_sha256,
                                                          "train_config": m.get("train_config", {}),
-                                                         "provenance": m.get("provenance", {})}}
+                                                         "provenance": m.get("provenance", {}),
+                                                         "build": m.get("build", [])}}
     changes = inference_changes(args)
     own = args.out or args.checkpoint
     path = attach_set_generator(args.checkpoint, source.model, source.codec.state_dict(), metrics, changes,

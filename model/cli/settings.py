@@ -47,7 +47,8 @@ HELP = {
     "default_draw": "samples drawn for a request without draw (0: its num_samples)",
     "selection": "how representatives are chosen when draw > num_samples",
     "final_tokens": "last reverse step: threshold the expected bits, or sample each code from the denoiser",
-    "noise_scale": "std of the sampler's start noise A_K (1: the model's prior N(0, I)); of z for the set generator",
+    "noise_scale": "std of the sampler's start noise A_K (1: the model's prior N(0, I))",
+    "set_noise_scale": "std of the set generator's noise z (1: as trained)",
     "set_beam": "beam of the search that turns the set generator's draws into tokens",
     "generator": "what draws the samples: the diffusion policy, or the bundle's best-of-K set generator "
                  "(set: also --default-guidance-scale 0 unless given)",

@@ -11,6 +11,8 @@ import re
 import shlex
 from pathlib import Path
 
+from model.baselines.cli import baseline_job
+from model.baselines.train import set_generator_config
 from model.cli.main import build_parser, train_job
 from model.cli.settings import inference_changes
 from model.config import DATA_ADDED_KEYS, INFERENCE_ADDED_KEYS, InferenceConfig, ReachConfig, TrainConfig, to_dict
@@ -34,23 +36,32 @@ def _as_json(value):
 
 def test_readme_build_commands_reproduce_the_shipped_manifest():
     commands = _build_commands()
-    assert [c[0] for c in commands][:2] == ["train", "brs"]
-    assert all(c[0] == "set-inference" for c in commands[2:])  # settings chosen after training (on val)
+    names = [c[0] for c in commands]
+    assert names[:2] == ["train", "brs"] and names[-2:] == ["train-baseline", "attach-set-generator"]
+    assert all(n == "set-inference" for n in names[2:-2])  # settings chosen after training (on val)
     parser = build_parser()
-    train_args, brs_args, *settings = (parser.parse_args(c) for c in commands)
-    train_args.argv = commands[0]
+    train_args, brs_args, *settings, set_args, attach_args = (parser.parse_args(c) for c in commands)
+    train_args.argv, set_args.argv = commands[0], commands[-2]
     job = train_job(train_args)
     dc, cc, pc = job_configs(job)
     inference = dataclasses.replace(InferenceConfig(**job.inference_changes), **inference_changes(brs_args))
-    for step in settings:
+    for step in settings + [attach_args]:
         inference = dataclasses.replace(inference, **inference_changes(step))
     reach = dataclasses.replace(ReachConfig(), v_max=tuple(sorted(brs_args.v_max)))
     shipped = json.loads((DEFAULT_CHECKPOINT / "manifest.json").read_text())
-    configs = {"data": dc, "codec": cc, "policy": pc, "reach": reach, "inference": inference}
+    # The set generator is trained over the bundle the first commands build, and attached to it.
+    set_job = baseline_job(set_args)
+    assert set_job.kind == "set-generator" and Path(set_args.codec_from) == Path(train_args.out)
+    assert Path(attach_args.checkpoint) == Path(train_args.out) and Path(attach_args.source) == Path(set_args.out)
+    set_cfg = set_generator_config(set_job.set_generator, dc, cc.chunk_steps)
+    configs = {"data": dc, "codec": cc, "policy": pc, "reach": reach, "inference": inference, "set_generator": set_cfg}
     # Inference and data keys added after the shipped build read as what the bundle did (model.bundle.config_of).
     read = dict(shipped["configs"], inference={**INFERENCE_ADDED_KEYS, **shipped["configs"]["inference"]},
                 data={**DATA_ADDED_KEYS, **shipped["configs"]["data"]})
     assert read == _as_json({k: to_dict(v) for k, v in configs.items()})
+    trained_from = shipped["metrics"]["set_generator"]["trained_from"]
+    assert trained_from["train_config"] == _as_json(to_dict(set_job.train))
+    assert trained_from["provenance"]["scene"] == set_job.scene == train_args.scene
     train = _as_json(to_dict(job.train))
     # Recipe options added after the shipped build are absent from its manifest; their defaults are the recipe
     # that built it, so the README's command must leave them there.
@@ -65,7 +76,10 @@ def test_readme_build_commands_reproduce_the_shipped_manifest():
 def test_readme_train_times_are_the_manifest_train_seconds():
     # /v1/model reports metrics.train_seconds; the README quotes the same numbers.
     text = " ".join(README.read_text().split())
-    seconds = json.loads((DEFAULT_CHECKPOINT / "manifest.json").read_text())["metrics"]["train_seconds"]
+    metrics = json.loads((DEFAULT_CHECKPOINT / "manifest.json").read_text())["metrics"]
+    seconds = metrics["train_seconds"]
     quoted = re.search(r"codec ([\d.]+) s, policy ([\d.]+) s .*?reachable sets ([\d.]+) s", text)
     assert quoted is not None
     assert [float(q) for q in quoted.groups()] == [seconds["codec"], seconds["policy"], seconds["reach"]]
+    quoted = re.search(r"set generator ([\d.]+) s", text)
+    assert quoted is not None and float(quoted.group(1)) == metrics["set_generator"]["train_seconds"]

@@ -207,6 +207,7 @@ def test_the_attached_bundle_records_the_generator_and_its_training(attached, se
     trained = m["metrics"]["set_generator"]
     assert trained["trained_from"]["checkpoint_sha256"] == read_manifest(set_checkpoint)["bundle_sha256"]
     assert trained["epochs"] == TRAIN.epochs and trained["train_seconds"] > 0
+    assert trained["trained_from"]["build"] == read_manifest(set_checkpoint)["build"]
     assert m["build"][-1]["argv"][:2] == ["reachcast", "attach-set-generator"]
 
 
