@@ -186,6 +186,8 @@ ROWS = (
         "windows", "folds_new_set", 0.0, _set_generator(options=" --residuals meters")),
     Row("set_tracks", "best-of-K set generator (20 draws), residuals in step lengths, the tracks context's codec "
         "and windows", "folds_tracks_set", 0.0, _set_generator("_tr").replace("folds_new/", "folds_tracks/")),
+    Row("set_ss_ema", "best-of-K set generator (20 draws), residuals in step lengths, EMA of the weights (0.995)",
+        "folds_new_set_ema", 0.0, _set_generator("_ema", " --ema-decay 0.995")),
     Row("set_ss", "best-of-K set generator (20 draws), residuals in step lengths, new recipe's codec, context and "
         "windows", "folds_new_set_ss", 0.0, _set_generator("_ss")),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from model.baselines.autoregressive import KIND as AR_KIND
 from model.baselines.autoregressive import ARConfig, TokenTransformer, draw_gumbel
@@ -72,79 +73,40 @@ class DiffusionBCForecaster(BaselineForecaster):
         return traj, np.full((rows, req.num_tokens), -1, np.int64)  # no tokens: -1
 
 
-class AutoregressiveForecaster(BaselineForecaster):
-    """Transformer-discrete: tokens sampled one by one, decoded by the codec; no guidance."""
+class TokenBaselineForecaster(BaselineForecaster):
+    """A checkpoint of a network and the codec whose tokens it samples (``config_key`` names the network's config).
 
-    kind = AR_KIND
-    can_guide = False  # token sampling has no guided sampler: guidance_scale > 0 is refused, never ignored
-
-    def __init__(self, model: TokenTransformer, codec: HAQCodec, loaded):
-        dc, cc = loaded.data_cfg, codec.cfg
-        geo = ChunkGeometry(cc.chunk_steps, cc.scale_floor, dc.stationary_speed * dc.dt)
-        super().__init__(dc, geo, model.cfg.max_tokens, loaded, reach_runtime(loaded, cc.chunk_steps))
-        self.model, self.codec = model, codec
-        self.table = codec.code_table().double().numpy()
-
-    @classmethod
-    def load(cls, path: str | Path) -> AutoregressiveForecaster:
-        loaded = load_baseline(path, AR_KIND)
-        model = TokenTransformer(loaded.config("autoregressive", ARConfig))
-        codec = HAQCodec(loaded.config("codec", CodecConfig))
-        return cls(loaded.load_into(model, "model"), loaded.load_into(codec, "codec"), loaded)
-
-    def save(self, path: str | Path) -> Path:
-        """Write this model again as a checkpoint (same configs, weights, reachable sets and metadata)."""
-        configs = {"autoregressive": self.model.cfg, "codec": self.codec.cfg}
-        return save_baseline(path, self.kind, self.data_cfg, configs, {"model": self.model, "codec": self.codec},
-                             self.saved_info(), self.inference, self.saved_reach())
-
-    @property
-    def info(self) -> ModelInfo:
-        return replace(super().info, default_guidance_scale=0.0)  # no guidance for token sampling
-
-    def _model_info(self) -> dict[str, Any]:
-        return {"codebook_size": self.codec.cfg.codebook_size}
-
-    def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
-                gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
-        gumbel = draw_gumbel(gen, len(hists), req.num_tokens, self.model.cfg.codebook_size)
-        tokens = self.model.sample(self.model.encode_history(feats), gumbel).numpy()
-        return decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo), tokens
-
-
-class SetGeneratorForecaster(BaselineForecaster, CodecCalls):
-    """The best-of-K set generator (``model.baselines.set_generator``); its draws are returned as codec tokens.
-
-    Each draw is encoded by the codec's closed-loop search (``inference.set_beam``) and decoded, so a
-    trajectory is exactly ``decode`` of its tokens. ``inference.set_noise_scale`` scales z (1: as trained).
-    No guidance: a draw has no reverse steps to guide, so ``guidance_scale > 0`` is refused. ``encode`` and
-    ``decode`` are the codec's, as for our Forecaster, so the service serves this model as it serves ours.
+    Neither network has a guided sampler: ``guidance_scale > 0`` is refused, never ignored.
     """
 
-    kind = SET_KIND
     can_guide = False
+    config_key = ""
+    network: type = nn.Module
+    network_config: type = object
 
-    def __init__(self, model: SetGenerator, codec: HAQCodec, loaded):
+    def __init__(self, model: nn.Module, codec: HAQCodec, loaded):
         dc, cc = loaded.data_cfg, codec.cfg
         geo = ChunkGeometry(cc.chunk_steps, cc.scale_floor, dc.stationary_speed * dc.dt)
-        super().__init__(dc, geo, model.cfg.max_steps // cc.chunk_steps, loaded, reach_runtime(loaded, cc.chunk_steps))
+        super().__init__(dc, geo, self.max_tokens_of(model.cfg, cc.chunk_steps), loaded,
+                         reach_runtime(loaded, cc.chunk_steps))
         self.model, self.codec = model, codec
         self.table = codec.code_table().double().numpy()
 
-    @property
-    def encode_beam(self) -> int:
-        return self.inference.encode_beam
+    @staticmethod
+    def max_tokens_of(cfg: Any, chunk_steps: int) -> int:
+        """The longest forecast, in tokens, the network of config ``cfg`` samples."""
+        raise NotImplementedError
 
     @classmethod
-    def load(cls, path: str | Path) -> SetGeneratorForecaster:
-        loaded = load_baseline(path, SET_KIND)
-        model = SetGenerator(loaded.config("set_generator", SetGeneratorConfig))
+    def load(cls, path: str | Path) -> TokenBaselineForecaster:
+        loaded = load_baseline(path, cls.kind)
+        model = cls.network(loaded.config(cls.config_key, cls.network_config))
         codec = HAQCodec(loaded.config("codec", CodecConfig))
         return cls(loaded.load_into(model, "model"), loaded.load_into(codec, "codec"), loaded)
 
     def save(self, path: str | Path) -> Path:
         """Write this model again as a checkpoint (same configs, weights, reachable sets and metadata)."""
-        configs = {"set_generator": self.model.cfg, "codec": self.codec.cfg}
+        configs = {self.config_key: self.model.cfg, "codec": self.codec.cfg}
         return save_baseline(path, self.kind, self.data_cfg, configs, {"model": self.model, "codec": self.codec},
                              self.saved_info(), self.inference, self.saved_reach())
 
@@ -154,6 +116,44 @@ class SetGeneratorForecaster(BaselineForecaster, CodecCalls):
 
     def _model_info(self) -> dict[str, Any]:
         return {"codebook_size": self.codec.cfg.codebook_size}
+
+
+class AutoregressiveForecaster(TokenBaselineForecaster):
+    """Transformer-discrete: tokens sampled one by one, decoded by the codec; no guidance."""
+
+    kind = AR_KIND
+    config_key, network, network_config = "autoregressive", TokenTransformer, ARConfig
+
+    @staticmethod
+    def max_tokens_of(cfg: ARConfig, chunk_steps: int) -> int:
+        return cfg.max_tokens
+
+    def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
+                gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+        gumbel = draw_gumbel(gen, len(hists), req.num_tokens, self.model.cfg.codebook_size)
+        tokens = self.model.sample(self.model.encode_history(feats), gumbel).numpy()
+        return decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo), tokens
+
+
+class SetGeneratorForecaster(TokenBaselineForecaster, CodecCalls):
+    """The best-of-K set generator (``model.set_generator``); its draws are returned as codec tokens.
+
+    Each draw is encoded by the codec's closed-loop search (``inference.set_beam``) and decoded, so a
+    trajectory is exactly ``decode`` of its tokens. ``inference.set_noise_scale`` scales z (1: as trained).
+    A draw has no reverse steps to guide. ``encode`` and ``decode`` are the codec's, as for our Forecaster.
+    (The service serves a set generator attached to our bundle: ``reachcast attach-set-generator``.)
+    """
+
+    kind = SET_KIND
+    config_key, network, network_config = "set_generator", SetGenerator, SetGeneratorConfig
+
+    @staticmethod
+    def max_tokens_of(cfg: SetGeneratorConfig, chunk_steps: int) -> int:
+        return cfg.max_steps // chunk_steps
+
+    @property
+    def encode_beam(self) -> int:
+        return self.inference.encode_beam
 
     def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
                 gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
