@@ -15,9 +15,10 @@ train the generator for the best of K from the start (MoFlow's IMLE student, LED
    of ADE + ``fde_weight`` * FDE, for each horizon of ``horizons`` the window reaches (one model serves
    8→12 and 8→24), averaged over windows and horizons. Only the nearest draw learns from a window, which is
    what spreads the draws over the futures a history allows.
-4. Serving (``SetGeneratorForecaster``): the draws are put in the world frame and encoded into the codec's
-   tokens by closed-loop search, and the forecast is the decoded tokens, so that every trajectory is
-   ``decode`` of its tokens (API.md) and the reachable sets score it as they score the policy's.
+4. Serving (``draw_tokens``; our ``Forecaster`` with ``inference.generator`` "set", for unguided requests, and
+   the ``set-generator`` checkpoints of ``model.baselines``): the draws are put in the world frame and encoded
+   into the codec's tokens by closed-loop search, and the forecast is the decoded tokens, so that every
+   trajectory is ``decode`` of its tokens (API.md) and the reachable sets score it as they score the policy's.
 """
 
 from __future__ import annotations

@@ -28,6 +28,8 @@ def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--d-model", type=int, default=128, help="width of the history encoding and the network")
     p.add_argument("--draws", type=int, default=20,
                    help="set-generator: draws per training window, of which the nearest learns (the K of best-of-K)")
+    p.add_argument("--horizons", type=int, nargs="+", default=[12, 24],
+                   help="set-generator: steps at which the best of the draws is scored in training")
     p.add_argument("--residuals", choices=("steps", "meters"), default="steps",
                    help="set-generator: its draws' departures from constant velocity in units of the walker's last "
                    "step length, or in meters")
@@ -61,7 +63,7 @@ def baseline_job(args: argparse.Namespace):
         kind=args.kind, out=Path(args.out), codec_from=Path(args.codec_from),
         data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
         diffusion=DiffusionBCConfig(d_model=args.d_model), autoregressive=ARConfig(d_model=args.d_model),
-        set_generator=SetGeneratorConfig(d_model=args.d_model, draws=args.draws,
+        set_generator=SetGeneratorConfig(d_model=args.d_model, draws=args.draws, horizons=tuple(args.horizons),
                                          speed_scaled=args.residuals == "steps"),
         train=BaselineTrainConfig(seed=args.seed, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                                   max_batches_per_epoch=args.max_batches, train_context=args.train_context,

@@ -216,8 +216,10 @@ def test_the_cli_trains_a_set_generator_and_refuses_bad_draws(tiny_reach_checkpo
             "--out", str(tmp_path / "s")]
     assert main(base + ["--draws", "0"]) == 2
     assert "--draws" in capsys.readouterr().err and not (tmp_path / "s").exists()
-    assert main(base + ["--epochs", "1", "--max-batches", "2", "--d-model", "16", "--draws", "4"]) == 0
-    assert json.loads((tmp_path / "s" / "manifest.json").read_text())["configs"]["set_generator"]["draws"] == 4
+    assert main(base + ["--epochs", "1", "--max-batches", "2", "--d-model", "16", "--draws", "4", "--horizons", "8",
+                        "--residuals", "meters"]) == 0
+    cfg = json.loads((tmp_path / "s" / "manifest.json").read_text())["configs"]["set_generator"]
+    assert cfg["draws"] == 4 and cfg["horizons"] == [8] and cfg["speed_scaled"] is False
 
 
 def test_the_matrix_form_search_picks_the_codes_of_the_direct_search(forecaster):
