@@ -188,6 +188,8 @@ ROWS = (
         "and windows", "folds_tracks_set", 0.0, _set_generator("_tr").replace("folds_new/", "folds_tracks/")),
     Row("set_ss_ema", "best-of-K set generator (20 draws), residuals in step lengths, EMA of the weights (0.995)",
         "folds_new_set_ema", 0.0, _set_generator("_ema", " --ema-decay 0.995")),
+    Row("set_h12", "best-of-K set generator (20 draws), residuals in step lengths, scored at 12 steps only in "
+        "training", "folds_new_set_h12", 0.0, _set_generator("_h12", " --horizons 12")),
     Row("set_ss", "best-of-K set generator (20 draws), residuals in step lengths, new recipe's codec, context and "
         "windows", "folds_new_set_ss", 0.0, _set_generator("_ss")),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
