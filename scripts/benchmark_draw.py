@@ -80,6 +80,7 @@ def main() -> int:
                        f"{load:.1f} at the start", "guidance_scale": scale,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seconds": round(time.time() - started)}
     out = Path(args.out_dir)
+    out.mkdir(parents=True, exist_ok=True)  # a new --out-dir, not only scripts/results
     (out / "draw.json").write_text(json.dumps({**meta, "median_ms": med}, indent=1) + "\n")
     lines = ["# Latency against M (draw) (generated)", "", f"`{meta['command']}`  ",
              f"Commit {meta['commit']}, checkpoint {meta['checkpoint_sha256']}, selection {meta['selection']}, "
