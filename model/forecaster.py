@@ -19,6 +19,7 @@ import torch
 from model.bundle import load_model
 from model.codec.chunking import ChunkGeometry, decode_from, encode_search, start_frames
 from model.codec.haq import HAQCodec
+from model.config import InferenceConfig
 from model.diffusion.bits import bit2int
 from model.diffusion.inference import InferencePolicy, runnable_precision
 from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
@@ -113,13 +114,18 @@ class CodecCalls:
     """``decode`` and ``encode`` over a codec's decoded code table: what /v1/decode and /v1/encode call.
 
     Every forecaster that answers in the codec's tokens (ours, the set generator) has them; it holds
-    ``codec``, ``table`` ((codebook_size, chunk_steps, 2) decoded chunks), ``geo`` and ``encode_beam``.
+    ``codec``, ``table`` ((codebook_size, chunk_steps, 2) decoded chunks), ``geo`` and ``inference``.
     """
 
     codec: HAQCodec
     table: np.ndarray
     geo: ChunkGeometry
-    encode_beam: int
+    inference: InferenceConfig
+
+    @property
+    def encode_beam(self) -> int:
+        """The beam of /v1/encode's closed-loop search (the inference config's)."""
+        return self.inference.encode_beam
 
     def decode(self, histories: list[np.ndarray], tokens: list[np.ndarray]) -> list[np.ndarray]:
         """World-frame futures (k_i * chunk_steps, 2) of token sequences (k_i,) after each history."""
@@ -184,10 +190,6 @@ class Forecaster(CodecCalls):
     def ddim_steps(self, steps: int | None) -> None:
         # Benchmarks switch samplers on a loaded model; the config checks the value.
         self.inference = dataclasses.replace(self.inference, sampler="ddim" if steps else "ddpm", steps=steps or 0)
-
-    @property
-    def encode_beam(self) -> int:
-        return self.inference.encode_beam
 
     @property
     def context_source(self) -> str:

@@ -96,17 +96,19 @@ _DBC_NEW = _BASELINE_NEW.replace("{kind}", "diffusion-bc")
 # The best-of-K set generator (model.set_generator) over the codec and context of the new recipe's fold, trained
 # with the new recipe's windows (12 full passes, epoch by its best-of-K val loss), then attached to a copy of that
 # fold's bundle and switched on (--generator set): the fold then serves as the shipped model does.
-_SET_TRAIN = ("{py} -m model.cli.main train-baseline --kind set-generator --codec-from {root}/folds_new/{scene} "
+_SET_TRAIN = ("{py} -m model.cli.main train-baseline --kind set-generator --codec-from {root}/{codec}/{scene} "
               "--data-dir {data} --scene {scene} --out {root}/folds_setgen{suffix}/{scene} --epochs 12 --max-batches 0 "
               "--batch-size 256 --train-context request --augment-copies 1 --threads {threads} --quiet{options}")
-_SET_ATTACH = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/folds_new/{scene} {fold}.tmp && {py} -m "
+_SET_ATTACH = ("rm -rf {fold}.tmp && mkdir -p {out} && cp -r {root}/{codec}/{scene} {fold}.tmp && {py} -m "
                "model.cli.main attach-set-generator --checkpoint {fold}.tmp --from {root}/folds_setgen{suffix}/{scene} "
                "--generator set && mv {fold}.tmp {fold}")
 
 
-def _set_generator(suffix: str = "", options: str = "") -> str:
-    """Training command of a set-generator row: train (into folds_setgen<suffix>), then attach to a fold copy."""
-    return (_SET_TRAIN + " && " + _SET_ATTACH).replace("{suffix}", suffix).replace("{options}", options)
+def _set_generator(suffix: str = "", options: str = "", codec: str = "folds_new") -> str:
+    """Training command of a set-generator row: train over the folds ``codec`` (into folds_setgen<suffix>),
+    then attach to a copy of that fold."""
+    return (_SET_TRAIN + " && " + _SET_ATTACH).replace("{suffix}", suffix).replace("{options}", options).replace(
+        "{codec}", codec)
 
 
 @dataclass(frozen=True)
@@ -185,7 +187,7 @@ ROWS = (
     Row("set_new", "best-of-K set generator (20 draws), residuals in meters, new recipe's codec, context and "
         "windows", "folds_new_set", 0.0, _set_generator(options=" --residuals meters")),
     Row("set_tracks", "best-of-K set generator (20 draws), residuals in step lengths, the tracks context's codec "
-        "and windows", "folds_tracks_set", 0.0, _set_generator("_tr").replace("folds_new/", "folds_tracks/")),
+        "and windows", "folds_tracks_set", 0.0, _set_generator("_tr", codec="folds_tracks")),
     Row("set_ss_ema", "best-of-K set generator (20 draws), residuals in step lengths, EMA of the weights (0.995)",
         "folds_new_set_ema", 0.0, _set_generator("_ema", " --ema-decay 0.995")),
     Row("set_h12", "best-of-K set generator (20 draws), residuals in step lengths, scored at 12 steps only in "

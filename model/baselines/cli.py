@@ -6,8 +6,7 @@ import argparse
 
 from model.cli.help import DefaultsHelpFormatter
 from model.config import TRAIN_CONTEXTS
-
-KINDS = ("diffusion-bc", "autoregressive", "set-generator")  # model.baselines.train.KINDS, without its imports
+from model.loading import KINDS
 
 
 def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:

@@ -151,10 +151,6 @@ class SetGeneratorForecaster(TokenBaselineForecaster, CodecCalls):
     def max_tokens_of(cfg: SetGeneratorConfig, chunk_steps: int) -> int:
         return cfg.max_steps // chunk_steps
 
-    @property
-    def encode_beam(self) -> int:
-        return self.inference.encode_beam
-
     def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
                 gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
         z = set_noise(gen, len(req.histories), req.drawn, self.model.cfg.noise_dim, self.inference.set_noise_scale)
