@@ -24,9 +24,9 @@ from model.diffusion.bits import bit2int
 from model.diffusion.inference import InferencePolicy, runnable_precision
 from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
 from model.info import ModelInfo, bundle_info
-from model.representatives import SELECTION, select, selection_method
+from model.representatives import SELECTION, choose, select, selection_method
 from model.scene import scene_features
-from model.set_generator import SetGenerator, draw_tokens, set_noise
+from model.set_generator import SetGenerator, draw_world, encode_draws, set_noise
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default"
 logger = logging.getLogger("reachcast.model")
@@ -57,17 +57,39 @@ class SceneForecast:
 
 
 def scene_forecast(traj: np.ndarray, tokens: np.ndarray, feas: np.ndarray | None,
-                   req: SceneRequest, selection: str = SELECTION) -> SceneForecast:
+                   req: SceneRequest, selection: str = SELECTION, weights: np.ndarray | None = None) -> SceneForecast:
     """The forecast of one request from its A * M drawn rows, agent-major: (R, H, 2), (R, tau), (R,) or None.
 
     With M > num_samples the representatives of each agent's M samples are kept (model.representatives).
+    ``weights`` (A, num_samples): the rows are representatives already chosen, with these weights
+    (``kept_draws``).
     """
-    shape = (len(req.histories), req.drawn)
+    drawn = req.drawn if weights is None else req.num_samples
+    shape = (len(req.histories), drawn)
     traj, tokens = traj.reshape(*shape, *traj.shape[1:]), tokens.reshape(*shape, -1)
     feas = None if feas is None else feas.reshape(shape)
+    if weights is not None:
+        return SceneForecast(traj, tokens, feas, weights)
     if req.drawn == req.num_samples:
         return SceneForecast(traj, tokens, feas, np.full(shape, 1.0 / req.num_samples))
     return SceneForecast(*select(traj, tokens, feas, req.num_samples, selection))
+
+
+def kept_draws(draws: np.ndarray, histories: list[np.ndarray], num_samples: int, feasibility,
+               selection: str = SELECTION) -> tuple[np.ndarray, np.ndarray]:
+    """The draws ``(A, K, H, 2)`` a request returns of its ``(A, M, H, 2)`` world draws, and their weights (A, K).
+
+    The set generator's draws are continuous, so its representatives are chosen among them before they are
+    encoded: only the K kept pay for the closed-loop search, and a returned trajectory is still ``decode``
+    of its tokens. ``feasibility(histories, futures (B, H, 2))`` -> (B,) or None scores the draws for the
+    "-feasible" selections. With M == K every draw is kept, with weight 1/K.
+    """
+    a, m = draws.shape[:2]
+    if m == num_samples:
+        return draws, np.full((a, m), 1.0 / m)
+    feas = feasibility([h for h in histories for _ in range(m)], draws.reshape(a * m, *draws.shape[2:]))
+    idx, weights = choose(draws, None if feas is None else feas.reshape(a, m), num_samples, selection)
+    return draws[np.arange(a)[:, None], idx], weights
 
 
 @dataclass(frozen=True)
@@ -310,27 +332,36 @@ class Forecaster(CodecCalls):
 
     def _set_forecast_group(self, reqs: list[SceneRequest], tau: int) -> list[SceneForecast]:
         """The forecasts of requests whose samples the set generator draws (each from its request's seed)."""
-        model, hists, counts, tokens = self.set_generator, [], [], []
+        model, hists, counts, tokens, weights = self.set_generator, [], [], [], []
+        selection = selection_method(self.inference.selection)
         for req in reqs:
             gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
             z = set_noise(gen, len(req.histories), req.drawn, model.cfg.noise_dim, self.inference.set_noise_scale)
-            tokens.append(draw_tokens(model, self._features(req), z, req.histories, tau, self.table, self.geo,
-                                      self.inference.set_beam))
-            hists.extend(h for h in req.histories for _ in range(req.drawn))
-            counts.append((len(req.histories), req.drawn))
+            draws = draw_world(model, self._features(req), z, req.histories, tau * self.geo.chunk_steps,
+                               self.geo.min_step)
+            kept, w = kept_draws(draws, req.histories, req.num_samples, self.feasibility, selection)
+            tokens.append(encode_draws(kept, req.histories, tau, self.table, self.geo, self.inference.set_beam))
+            weights.append(w)
+            hists.extend(h for h in req.histories for _ in range(req.num_samples))
+            counts.append((len(req.histories), req.num_samples))
         rows = self.reach.history_rows(hists) if self.reach is not None else None
-        return self._answer(reqs, counts, hists, start_frames(hists, self.geo), rows, np.concatenate(tokens))
+        return self._answer(reqs, counts, hists, start_frames(hists, self.geo), rows, np.concatenate(tokens), weights)
 
     def _answer(self, reqs: list[SceneRequest], counts: list[tuple[int, int]], hists: list[np.ndarray],
-                frame: tuple[np.ndarray, np.ndarray, np.ndarray], rows, tokens: np.ndarray) -> list[SceneForecast]:
-        """Decode the sampled tokens (R, tau) of every request's rows, score their feasibility, split per request."""
+                frame: tuple[np.ndarray, np.ndarray, np.ndarray], rows, tokens: np.ndarray,
+                weights: list[np.ndarray] | None = None) -> list[SceneForecast]:
+        """Decode the sampled tokens (R, tau) of every request's rows, score their feasibility, split per request.
+
+        weights: per request (A, num_samples) when its rows are representatives already chosen (``kept_draws``).
+        """
         traj = decode_from(frame, tokens, self.table, self.geo)
         feas = self.reach.feasibility(rows, traj) if rows is not None else None
         out, start, selection = [], 0, selection_method(self.inference.selection)
-        for req, (agents, samples) in zip(reqs, counts):
+        for i, (req, (agents, samples)) in enumerate(zip(reqs, counts)):
             n = agents * samples
             part = None if feas is None else feas[start:start + n]
-            out.append(scene_forecast(traj[start:start + n], tokens[start:start + n], part, req, selection))
+            out.append(scene_forecast(traj[start:start + n], tokens[start:start + n], part, req, selection,
+                                      None if weights is None else weights[i]))
             start += n
         return out
 

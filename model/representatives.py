@@ -213,13 +213,19 @@ def representatives(traj: np.ndarray, k: int, method: str = SELECTION,
     return chosen[order], counts[order] / m
 
 
+def choose(traj: np.ndarray, feasibility: np.ndarray | None, k: int,
+           method: str = SELECTION) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (A, K) of every agent's representatives among trajectories (A, M, T, 2) and their weights (A, K);
+    feasibility (A, M), or None without reachable sets."""
+    picks = [representatives(t, k, method, None if feasibility is None else feasibility[a])
+             for a, t in enumerate(traj)]
+    return np.stack([p[0] for p in picks]), np.stack([p[1] for p in picks])
+
+
 def select(traj: np.ndarray, tokens: np.ndarray, feasibility: np.ndarray | None, k: int,
            method: str = SELECTION) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
     """Representatives of every agent: inputs (A, M, T, 2), (A, M, tau), (A, M) or None (no reachable sets);
     outputs with K for M, plus the weights (A, K)."""
-    picks = [representatives(t, k, method, None if feasibility is None else feasibility[a])
-             for a, t in enumerate(traj)]
-    idx = np.stack([p[0] for p in picks])  # (A, K)
-    weights = np.stack([p[1] for p in picks])
+    idx, weights = choose(traj, feasibility, k, method)
     rows = np.arange(len(traj))[:, None]
     return traj[rows, idx], tokens[rows, idx], None if feasibility is None else feasibility[rows, idx], weights

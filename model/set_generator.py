@@ -15,10 +15,12 @@ train the generator for the best of K from the start (MoFlow's IMLE student, LED
    of ADE + ``fde_weight`` * FDE, for each horizon of ``horizons`` the window reaches (one model serves
    8→12 and 8→24), averaged over windows and horizons. Only the nearest draw learns from a window, which is
    what spreads the draws over the futures a history allows.
-4. Serving (``draw_tokens``; our ``Forecaster`` with ``inference.generator`` "set", for unguided requests, and
-   the ``set-generator`` checkpoints of ``model.baselines``): the draws are put in the world frame and encoded
-   into the codec's tokens by closed-loop search, and the forecast is the decoded tokens, so that every
-   trajectory is ``decode`` of its tokens (API.md) and the reachable sets score it as they score the policy's.
+4. Serving (``draw_world``, then ``encode_draws``; our ``Forecaster`` with ``inference.generator`` "set",
+   for unguided requests, and the ``set-generator`` checkpoints of ``model.baselines``): the draws are put in
+   the world frame and encoded into the codec's tokens by closed-loop search, and the forecast is the decoded
+   tokens, so that every trajectory is ``decode`` of its tokens (API.md) and the reachable sets score it as
+   they score the policy's. With ``draw`` M > K the representatives are chosen among the M continuous draws
+   before encoding (``model.forecaster.kept_draws``), so only the K returned draws pay for the search.
 """
 
 from __future__ import annotations
@@ -138,24 +140,32 @@ def set_noise(gen: torch.Generator, agents: int, draws: int, noise_dim: int, sca
     return torch.randn((agents, draws, noise_dim), generator=gen) * scale
 
 
-def draw_tokens(model: SetGenerator, feats: torch.Tensor, z: torch.Tensor, histories: list[np.ndarray],
-                num_tokens: int, table: np.ndarray, geo: ChunkGeometry, beam: int) -> np.ndarray:
-    """Codec tokens ``(A * K, num_tokens)`` of K draws for each of A agents, agent-major.
+def draw_world(model: SetGenerator, feats: torch.Tensor, z: torch.Tensor, histories: list[np.ndarray],
+               steps: int, min_step: float) -> np.ndarray:
+    """World-frame draws ``(A, K, steps, 2)``: K for each of A agents, feats (A, obs, F), z (A, K, noise_dim).
 
-    feats (A, obs, F) and histories (A of (T_i, 2)) of the agents; z (A, K, noise_dim). Each draw is put in the
-    world frame of its agent and encoded by the closed-loop search (``beam``), which histories of one length
-    run together.
+    histories (A of (T_i, 2)) give each agent's frame; histories of one length are turned together.
     """
-    a, k = z.shape[:2]
-    steps = num_tokens * geo.chunk_steps
     with torch.no_grad():
         local = model.generate(feats, z)[:, :, :steps].double().numpy()  # (A, K, steps, 2)
+    world = np.empty_like(local)
+    for idx in indices_by_length(histories):
+        origin, heading = agent_frame(np.stack([histories[i] for i in idx]), min_step)
+        world[idx] = from_frame(local[idx], origin[:, None], heading[:, None])
+    return world
+
+
+def encode_draws(world: np.ndarray, histories: list[np.ndarray], num_tokens: int, table: np.ndarray,
+                 geo: ChunkGeometry, beam: int) -> np.ndarray:
+    """Codec tokens ``(A * K, num_tokens)``, agent-major, of world draws ``(A, K, num_tokens * chunk_steps, 2)``.
+
+    Each draw is encoded after its agent's history by the closed-loop search (``beam``), which histories of
+    one length run together.
+    """
+    a, k, steps = world.shape[:3]
     tokens = np.zeros((a, k, num_tokens), np.int64)
     for idx in indices_by_length(histories):
-        hist = np.stack([histories[i] for i in idx])  # (n, T, 2)
-        origin, heading = agent_frame(hist, geo.min_step)
-        world = from_frame(local[idx], origin[:, None], heading[:, None])  # (n, K, steps, 2)
-        rows = np.repeat(hist, k, 0)
-        tokens[idx] = encode_search(rows, world.reshape(len(idx) * k, steps, 2), table, geo, beam).reshape(
+        rows = np.repeat(np.stack([histories[i] for i in idx]), k, 0)
+        tokens[idx] = encode_search(rows, world[idx].reshape(len(idx) * k, steps, 2), table, geo, beam).reshape(
             len(idx), k, num_tokens)
     return tokens.reshape(a * k, num_tokens)

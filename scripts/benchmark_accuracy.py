@@ -61,6 +61,7 @@ _LONG = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.
 # The new recipe with its augmented copies also rescaled in speed (TrainConfig.augment_scale), codec and policy.
 _NEW_SCALE = f"{_NEW} --augment-scale {{scale}}"
 REP_DRAW = 200  # M of the representatives' rows: 20 representatives of 200 drawn samples
+SHIPPED_SELECTION = "greedy-ade-feasible"  # the shipped bundle's selection (the folds' bundles say "none")
 
 
 def _retrained_policy(source: str, options: str) -> str:
@@ -123,9 +124,12 @@ class Row:
     draw: int = 0  # samples drawn per agent, of which num_samples representatives are scored (0: i.i.d.)
     final_tokens: str = "threshold"  # our sampler's last step (InferenceConfig.final_tokens)
     noise_scale: float = 1.0  # our sampler's start-noise std (InferenceConfig.noise_scale), chosen on val
+    selection: str = ""  # how representatives are chosen (InferenceConfig.selection) with draw; "": the fold's
 
     def configure(self, fc) -> None:
         """Set this row's sampler on a loaded model (rows sharing a fold share it); baselines have none."""
+        if self.selection:
+            fc.inference = dataclasses.replace(fc.inference, selection=self.selection)
         if hasattr(fc, "ddim_steps"):  # our Forecaster
             fc.ddim_steps = self.ddim_steps or None
             fc.inference = dataclasses.replace(fc.inference, final_tokens=self.final_tokens,
@@ -194,6 +198,17 @@ ROWS = (
         "training", "folds_new_set_h12", 0.0, _set_generator("_h12", " --horizons 12")),
     Row("set_ss", "best-of-K set generator (20 draws), residuals in step lengths, new recipe's codec, context and "
         "windows", "folds_new_set_ss", 0.0, _set_generator("_ss")),
+    Row("set_h512", "best-of-K set generator (20 draws), residuals in step lengths, hidden width 512",
+        "folds_new_set_h512", 0.0, _set_generator("_h512", " --hidden 512")),
+    Row("set_e20", "best-of-K set generator (20 draws), residuals in step lengths, 20 epochs",
+        "folds_new_set_e20", 0.0, _set_generator("_e20", " --epochs 20")),
+    Row("set_as2", "best-of-K set generator (20 draws), residuals in step lengths, copies speed-scaled x[1/2, 2]",
+        "folds_new_set_as2", 0.0, _set_generator("_as2", " --augment-scale 2")),
+    Row("set_ss_rep", f"best-of-K set generator, 20 representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} "
+        "(selection from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=REP_DRAW,
+        selection=SHIPPED_SELECTION),
+    Row("set_ss_rep500", f"best-of-K set generator, 20 representatives of 500 draws, {SHIPPED_SELECTION} (selection "
+        "from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=500, selection=SHIPPED_SELECTION),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),
     Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),

@@ -3,13 +3,17 @@
 ``--setting noise_scale`` (default): ``InferenceConfig.noise_scale``, the std of the reverse loop's start
 noise. ``--setting set_noise_scale``: the std of the set generator's noise z (``generator: "set"`` bundles).
 ``--setting guidance_scale``: the reachability guidance scale s of the request (the bundle's
-``default_guidance_scale``), at the bundle's noise scale or ``--noise-scale``.
+``default_guidance_scale``), at the bundle's noise scale or ``--noise-scale``. ``--setting draw``: the number
+M of samples drawn per agent, of which the 20 representatives are returned (the request's ``draw``, with the
+bundle's selection).
 
 Each checkpoint forecasts its own **val** split (the ``*_val.txt`` parts of the recordings it trained on: it
 never trained on them, they only chose its epoch) on the service path (``model.evaluate.forecast_instants``:
 one request per instant with every visible pedestrian, a seed per request from the base seed), once per
 value of ``--values``, best of 20. The chosen value is the one with the lowest minADE@20 averaged over the
-checkpoints and seeds (ties: the value nearest 1, both settings' reference); the test scenes are not read.
+checkpoints and seeds (ties: the value nearest 1, the scales' reference); the test scenes are not read. More
+samples to choose from cost time, so the chosen ``draw`` is instead the smallest M whose minADE + minFDE is
+within ``DRAW_TOLERANCE`` (1%) of the lowest over the values (the two minima scored together).
 Sample feasibility (share of the samples' transitions inside the reachable sets) is reported beside it.
 
     python scripts/select_sampler_setting.py --data-dir ../shared/data/eth_ucy --folds runs/folds_new \
@@ -17,6 +21,8 @@ Sample feasibility (share of the samples' transitions inside the reachable sets)
     python scripts/select_sampler_setting.py --data-dir ../shared/data/eth_ucy --checkpoint model/weights/default
     python scripts/select_sampler_setting.py --data-dir ../shared/data/eth_ucy --folds runs/folds_new \
         --setting guidance_scale --noise-scale 1.45 --values 0 1 2 3
+    python scripts/select_sampler_setting.py --data-dir ../shared/data/eth_ucy --folds runs/folds_new_set_ss \
+        --setting draw --values 20 200 500 1000
 
 ``--folds``: one leave-one-scene-out checkpoint per scene (``DIR/<scene>``, its val split is the other scenes'
 val parts). ``--checkpoint``: one bundle trained on every scene's train split (``--scene all``); its val
@@ -44,12 +50,14 @@ from model.evaluate import EvalSpec, forecast_instants, scene_instants
 from model.loading import load_forecaster
 from model.metrics import min_ade_fde
 from model.reports import provenance
+from model.representatives import SELECTIONS
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SETTINGS = {"noise_scale": "start-noise scale", "guidance_scale": "guidance scale",
-            "set_noise_scale": "set generator's noise scale"}
+            "set_noise_scale": "set generator's noise scale", "draw": "draw (samples drawn per agent)"}
 DEFAULT_VALUES = {"noise_scale": [1.0, 1.15, 1.3, 1.45, 1.6], "guidance_scale": [0.0, 0.5, 1.0, 2.0, 3.0],
-                  "set_noise_scale": [0.8, 0.9, 1.0, 1.1, 1.2]}
+                  "set_noise_scale": [0.8, 0.9, 1.0, 1.1, 1.2], "draw": [20, 200, 500, 1000]}
+DRAW_TOLERANCE = 0.01  # --setting draw: the smallest M within this share of the lowest minADE + minFDE
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -64,6 +72,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help=f"values tried (default: {DEFAULT_VALUES})")
     p.add_argument("--noise-scale", type=float, default=None,
                    help="with --setting guidance_scale: the start-noise scale of every cell (default: the bundle's)")
+    p.add_argument("--selection", default=None, choices=SELECTIONS,
+                   help="with --setting draw: how the representatives are chosen (default: the bundle's)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="base seeds")
     p.add_argument("--max-instants", type=int, default=100, help="evenly spaced val instants per checkpoint")
     p.add_argument("--num-samples", type=int, default=20)
@@ -79,7 +89,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--values must all be > 0 for the noise scale")
     if any(not v >= 0 for v in args.values):
         p.error("--values must all be >= 0")
-    if 1.0 not in args.values:
+    if args.selection is not None and args.setting != "draw":
+        p.error("--selection is only for --setting draw")
+    if args.setting == "draw":
+        if any(v != int(v) or v < args.num_samples for v in args.values):
+            p.error(f"--values must be whole numbers of samples >= --num-samples ({args.num_samples}) for draw")
+    elif 1.0 not in args.values:
         p.error("--values must include 1.0, the reference (the model's own prior; the default guidance scale)")
     if args.noise_scale is not None and (args.setting != "guidance_scale" or not args.noise_scale > 0):
         p.error("--noise-scale is a value > 0, and only with --setting guidance_scale")
@@ -97,21 +112,28 @@ def cell_key(name: str, bundle: str, value: float, seed: int, args: argparse.Nam
     """A cell's cache key; the noise scale's keeps the form it had before the guidance scale was added."""
     if args.setting == "noise_scale":
         return f"{name}|{bundle}|scale={value:g}|seed={seed}|instants={args.max_instants}"
+    if args.setting == "draw":
+        return (f"{name}|{bundle}|draw={value:g}|selection={args.selection or 'bundle'}|seed={seed}|"
+                f"instants={args.max_instants}")
     ns = "bundle" if args.noise_scale is None else f"{args.noise_scale:g}"
     return f"{name}|{bundle}|guidance={value:g}|noise={ns}|seed={seed}|instants={args.max_instants}"
 
 
 def val_cell(fc, scene: str, value: float, seed: int, args: argparse.Namespace) -> dict:
     """minADE/minFDE@K and sample feasibility of one checkpoint on its val instants at one value and base seed."""
-    guidance = None
+    guidance, draw = None, 0
     if args.setting in ("noise_scale", "set_noise_scale"):
         fc.inference = dataclasses.replace(fc.inference, **{args.setting: value})
+    elif args.setting == "draw":
+        draw = int(value)
+        if args.selection is not None:
+            fc.inference = dataclasses.replace(fc.inference, selection=args.selection)
     else:
         guidance = value
         if args.noise_scale is not None:
             fc.inference = dataclasses.replace(fc.inference, noise_scale=args.noise_scale)
     spec = EvalSpec(num_samples=args.num_samples, seed=seed, max_instants=args.max_instants, split="val",
-                    guidance_scale=guidance)
+                    guidance_scale=guidance, draw=draw)
     insts = scene_instants(fc, args.data_dir, scene, spec)
     t0 = time.time()
     w, samples, feas = forecast_instants(fc, insts, spec)
@@ -147,11 +169,9 @@ def main(argv: list[str] | None = None) -> int:
         per = {}
         for name in bundles:
             cells = [cache[cell_key(name, bundles[name], value, s, args)] for s in args.seeds]
-            per[name] = {k: _mean([c.get(k) for c in cells]) for k in ("ade", "fde", "endpoint_spread",
-                                                                         "sample_feasibility")}
-        table[value] = {"per": per, **{k: _mean([v[k] for v in per.values()])
-                                       for k in ("ade", "fde", "endpoint_spread", "sample_feasibility")}}
-    chosen = min(args.values, key=lambda v: (round(table[v]["ade"], 4), abs(v - 1.0)))
+            per[name] = {k: _mean([c.get(k) for c in cells]) for k in COLUMNS}
+        table[value] = {"per": per, **{k: _mean([v[k] for v in per.values()]) for k in COLUMNS}}
+    chosen = choose(table, args.setting)
     meta = {"command": shlex.join(["python", *sys.argv]), "commit": provenance.commit(), "bundles": bundles,
             "machine": f"{platform.machine()}, {args.threads} torch threads", "setting": args.setting,
             "noise_scale": args.noise_scale,
@@ -163,6 +183,18 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+COLUMNS = ("ade", "fde", "endpoint_spread", "sample_feasibility", "seconds")
+
+
+def choose(table: dict, setting: str) -> float:
+    """The chosen value of ``table`` (value -> its averages): the lowest minADE (ties: nearest 1), or for
+    ``draw`` the smallest M whose minADE + minFDE is within ``DRAW_TOLERANCE`` of the lowest."""
+    if setting == "draw":
+        best = min(t["ade"] + t["fde"] for t in table.values())
+        return min(v for v, t in table.items() if t["ade"] + t["fde"] <= best * (1 + DRAW_TOLERANCE))
+    return min(table, key=lambda v: (round(table[v]["ade"], 4), abs(v - 1.0)))
+
+
 def _mean(values: list) -> float | None:
     """The mean, or None where a value is missing (a cell without reachable sets, or from before a column)."""
     return None if any(v is None for v in values) else float(np.mean(values))
@@ -172,7 +204,9 @@ def report(meta: dict, table: dict, names: list[str], args: argparse.Namespace) 
     """The markdown table of every value, per checkpoint and on average, with the chosen one marked."""
     what = SETTINGS[args.setting]
     sampler = f"DDIM-{args.ddim_steps}" if args.ddim_steps else "the bundle's sampler"
-    if args.setting in ("noise_scale", "set_noise_scale"):
+    if args.setting == "draw":
+        held = f"the bundle's default guidance, representatives chosen by {args.selection or 'the bundle selection'}"
+    elif args.setting in ("noise_scale", "set_noise_scale"):
         held = "the bundle's default guidance"
     else:
         held = ("the bundle's start-noise scale" if args.noise_scale is None
@@ -186,15 +220,19 @@ def report(meta: dict, table: dict, names: list[str], args: argparse.Namespace) 
              f"mean over base seeds {args.seeds}. Endpoint spread: mean distance of a sample's endpoint from the mean "
              "endpoint of its agent's samples. Sample feasibility: share of the samples' transitions inside the "
              "reachable sets.", "",
-             f"| {what} | " + " | ".join(names) + " | average minADE/minFDE | endpoint spread | sample feasibility |",
-             "|---|" + "---|" * (len(names) + 3)]
+             f"| {what} | " + " | ".join(names) + " | average minADE/minFDE | endpoint spread | sample feasibility "
+             "| s per checkpoint and seed |", "|---|" + "---|" * (len(names) + 4)]
     for v, t in table.items():
         cells = " | ".join(f"{t['per'][n]['ade']:.3f}/{t['per'][n]['fde']:.3f}" for n in names)
         feas = "n/a" if t["sample_feasibility"] is None else f"{t['sample_feasibility']:.3f}"
         mark = " **(chosen)**" if v == meta["chosen"] else ""
-        lines.append(f"| {v:g}{mark} | {cells} | {t['ade']:.3f}/{t['fde']:.3f} | {t['endpoint_spread']:.2f} | {feas} |")
-    lines += ["", f"Chosen: **{meta['chosen']:g}**, the lowest average val minADE@{args.num_samples} "
-              "(ties: nearest 1)."]
+        secs = "n/a" if t["seconds"] is None else f"{t['seconds']:.0f}"
+        lines.append(f"| {v:g}{mark} | {cells} | {t['ade']:.3f}/{t['fde']:.3f} | {t['endpoint_spread']:.2f} | {feas} "
+                     f"| {secs} |")
+    rule = (f"the smallest M whose average val minADE + minFDE is within {DRAW_TOLERANCE:.0%} of the lowest"
+            if args.setting == "draw" else f"the lowest average val minADE@{args.num_samples} (ties: nearest 1)")
+    lines += ["", f"Chosen: **{meta['chosen']:g}**, {rule}. Seconds are shared-machine times of one cell (every "
+              "val instant of one checkpoint at one seed)."]
     return "\n".join(lines)
 
 

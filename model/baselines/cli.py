@@ -29,6 +29,10 @@ def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
                    help="set-generator: draws per training window, of which the nearest learns (the K of best-of-K)")
     p.add_argument("--horizons", type=int, nargs="+", default=[12, 24],
                    help="set-generator: steps at which the best of the draws is scored in training")
+    p.add_argument("--fde-weight", type=float, default=1.0,
+                   help="set-generator: weight of a draw's final displacement next to its average one in training")
+    p.add_argument("--hidden", type=int, default=256,
+                   help="set-generator: width of its history encoder's and decoder's hidden layers")
     p.add_argument("--residuals", choices=("steps", "meters"), default="steps",
                    help="set-generator: its draws' departures from constant velocity in units of the walker's last "
                    "step length, or in meters")
@@ -39,6 +43,8 @@ def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
                    help="training windows' social context: every track of the recording, or the service's")
     p.add_argument("--augment-copies", type=int, default=0,
                    help="rotated (half also mirrored) copies of every training recording")
+    p.add_argument("--augment-scale", type=float, default=1.0, metavar="S",
+                   help="scale those copies' positions (so speeds) log-uniformly in [1/S, S] (1: off)")
     p.add_argument("--ema-decay", type=float, default=0.0, help="EMA of the weights, saved instead (0: off)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -56,17 +62,20 @@ def baseline_job(args: argparse.Namespace):
     from model.set_generator import SetGeneratorConfig
 
     if args.threads < 0 or args.val_stride < 1 or args.max_batches < 0 or args.beam < 0 or args.d_model < 1 \
-            or args.draws < 1:
-        raise ValueError("--threads, --max-batches and --beam must be >= 0; --val-stride, --d-model and --draws >= 1")
+            or args.draws < 1 or args.hidden < 1 or not args.fde_weight >= 0:
+        raise ValueError("--threads, --max-batches, --beam and --fde-weight must be >= 0; --val-stride, --d-model, "
+                         "--draws and --hidden >= 1")
     return BaselineJob(
         kind=args.kind, out=Path(args.out), codec_from=Path(args.codec_from),
         data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
         diffusion=DiffusionBCConfig(d_model=args.d_model), autoregressive=ARConfig(d_model=args.d_model),
-        set_generator=SetGeneratorConfig(d_model=args.d_model, draws=args.draws, horizons=tuple(args.horizons),
+        set_generator=SetGeneratorConfig(d_model=args.d_model, hidden=args.hidden, draws=args.draws,
+                                         horizons=tuple(args.horizons), fde_weight=args.fde_weight,
                                          speed_scaled=args.residuals == "steps"),
         train=BaselineTrainConfig(seed=args.seed, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                                   max_batches_per_epoch=args.max_batches, train_context=args.train_context,
-                                  augment_copies=args.augment_copies, ema_decay=args.ema_decay),
+                                  augment_copies=args.augment_copies, augment_scale=args.augment_scale,
+                                  ema_decay=args.ema_decay),
         encode_beam=args.beam, val_stride=args.val_stride, progress=not args.quiet,
         build=command_step(args.argv, args.out))
 

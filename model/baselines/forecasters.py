@@ -20,10 +20,11 @@ from model.codec.chunking import ChunkGeometry, decode_from, start_frames
 from model.codec.haq import HAQCodec
 from model.config import CodecConfig
 from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
-from model.forecaster import CodecCalls, SceneRequest
+from model.forecaster import CodecCalls, SceneForecast, SceneRequest, kept_draws, scene_forecast
 from model.info import ModelInfo
+from model.representatives import selection_method
 from model.set_generator import KIND as SET_KIND
-from model.set_generator import SetGenerator, SetGeneratorConfig, draw_tokens, set_noise
+from model.set_generator import SetGenerator, SetGeneratorConfig, draw_world, encode_draws, set_noise
 
 
 class DiffusionBCForecaster(BaselineForecaster):
@@ -151,9 +152,15 @@ class SetGeneratorForecaster(TokenBaselineForecaster, CodecCalls):
     def max_tokens_of(cfg: SetGeneratorConfig, chunk_steps: int) -> int:
         return cfg.max_steps // chunk_steps
 
-    def _sample(self, req: SceneRequest, feats: torch.Tensor, hists: list[np.ndarray],
-                gen: torch.Generator) -> tuple[np.ndarray, np.ndarray]:
+    def _forecast_one(self, req: SceneRequest) -> SceneForecast:
+        # The representatives are chosen among the continuous draws before encoding (``kept_draws``).
+        gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
         z = set_noise(gen, len(req.histories), req.drawn, self.model.cfg.noise_dim, self.inference.set_noise_scale)
-        tokens = draw_tokens(self.model, feats[::req.drawn], z, req.histories, req.num_tokens, self.table, self.geo,
-                             self.inference.set_beam)  # feats repeat each agent's once per draw
-        return decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo), tokens
+        draws = draw_world(self.model, self.features(req), z, req.histories, req.num_tokens * self.geo.chunk_steps,
+                           self.geo.min_step)
+        kept, weights = kept_draws(draws, req.histories, req.num_samples, self.feasibility,
+                                   selection_method(self.inference.selection))
+        tokens = encode_draws(kept, req.histories, req.num_tokens, self.table, self.geo, self.inference.set_beam)
+        hists = [h for h in req.histories for _ in range(req.num_samples)]
+        traj = decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo)
+        return scene_forecast(traj, tokens, self.feasibility(hists, traj), req, weights=weights)

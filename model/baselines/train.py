@@ -48,12 +48,14 @@ class BaselineTrainConfig:
     # Epochs are still chosen by the validation loss: the val minADE needs a sampler per kind.
     train_context: str = "recording"  # the windows' context: "recording" (every track) or "request" (the service's)
     augment_copies: int = 0  # rotated (and half of them mirrored) copies of every training recording
+    augment_scale: float = 1.0  # those copies' positions (so speeds) scaled log-uniformly in [1/s, s] (1: off)
     ema_decay: float = 0.0  # EMA of the weights, validated and saved instead of the last step (0: off)
 
     def windows_config(self, val_stride: int) -> TrainConfig:
         """The ``TrainConfig`` that makes this job's windows; it checks the shared options when made."""
         return TrainConfig(seed=self.seed, val_stride=val_stride, train_context=self.train_context,
-                           augment_copies=self.augment_copies, ema_decay=self.ema_decay)
+                           augment_copies=self.augment_copies, augment_scale=self.augment_scale,
+                           ema_decay=self.ema_decay)
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ import shlex
 from pathlib import Path
 
 from model.baselines.cli import baseline_job
-from model.baselines.train import set_generator_config
+from model.baselines.train import BaselineTrainConfig, set_generator_config
 from model.cli.main import build_parser, train_job
 from model.cli.settings import inference_changes
 from model.config import DATA_ADDED_KEYS, INFERENCE_ADDED_KEYS, InferenceConfig, ReachConfig, TrainConfig, to_dict
@@ -60,7 +60,10 @@ def test_readme_build_commands_reproduce_the_shipped_manifest():
                 data={**DATA_ADDED_KEYS, **shipped["configs"]["data"]})
     assert read == _as_json({k: to_dict(v) for k, v in configs.items()})
     trained_from = shipped["metrics"]["set_generator"]["trained_from"]
-    assert trained_from["train_config"] == _as_json(to_dict(set_job.train))
+    set_train = _as_json(to_dict(set_job.train))  # options added after the build: absent there, at their defaults
+    set_added = {k: v for k, v in set_train.items() if k not in trained_from["train_config"]}
+    assert set_added == {k: v for k, v in _as_json(to_dict(BaselineTrainConfig())).items() if k in set_added}
+    assert trained_from["train_config"] == {k: v for k, v in set_train.items() if k not in set_added}
     assert trained_from["provenance"]["scene"] == set_job.scene == train_args.scene
     train = _as_json(to_dict(job.train))
     # Recipe options added after the shipped build are absent from its manifest; their defaults are the recipe

@@ -23,7 +23,16 @@ from model.data.windows import make_windows
 from model.forecaster import Forecaster, SceneRequest
 from model.loading import load_forecaster
 from model.metrics import constant_velocity, min_ade_fde
-from model.set_generator import RESIDUAL_SCALE, STEP_RESIDUAL_SCALE, SetGenerator, SetGeneratorConfig
+from model.representatives import choose, selection_method
+from model.scene import scene_features
+from model.set_generator import (
+    RESIDUAL_SCALE,
+    STEP_RESIDUAL_SCALE,
+    SetGenerator,
+    SetGeneratorConfig,
+    draw_world,
+    set_noise,
+)
 from service.settings import Settings
 from service.testing import LiveServer
 
@@ -155,6 +164,32 @@ def test_representatives_of_set_draws_are_drawn_samples_with_sorted_weights(fore
             np.testing.assert_array_equal(drawn.trajectories[a][match][0], out.trajectories[a, s])
 
 
+def test_representatives_are_chosen_among_the_continuous_draws_and_only_they_are_encoded(forecaster,
+                                                                                        set_checkpoint):
+    # The service's answer equals: draw M continuous futures from the request's seed, choose K of them by the
+    # bundle's selection (feasibility of the draws themselves), encode those K and decode them.
+    hist = _histories(3, 4)
+    req = SceneRequest(hist, 4, 3, 0.0, 8, draw=30)
+    out = forecaster.forecast([req])[0]
+    model, geo = forecaster.set_generator, forecaster.geo
+    z = set_noise(torch.Generator().manual_seed(8), 3, 30, model.cfg.noise_dim, forecaster.inference.set_noise_scale)
+    feats = torch.as_tensor(scene_features(hist, None, forecaster.context_source, forecaster.data_cfg,
+                                           geo.min_step), dtype=torch.float32)
+    draws = draw_world(model, feats, z, hist, 12, geo.min_step)  # (3, 30, 12, 2)
+    feas = forecaster.feasibility([h for h in hist for _ in range(30)], draws.reshape(90, 12, 2)).reshape(3, 30)
+    idx, weights = choose(draws, feas, 4, selection_method(forecaster.inference.selection))
+    np.testing.assert_allclose(out.weights, weights)
+    for a in range(3):
+        chosen = draws[a, idx[a]]  # (4, 12, 2)
+        tokens = encode_search(np.repeat(hist[a][None], 4, 0), chosen, forecaster.table, geo,
+                               forecaster.inference.set_beam)
+        np.testing.assert_array_equal(out.tokens[a], tokens)
+        np.testing.assert_allclose(out.trajectories[a], np.stack(forecaster.decode([hist[a]] * 4, list(tokens))),
+                                   atol=1e-9)
+    # The set-generator checkpoint (the benchmarks' form) chooses the same way.
+    np.testing.assert_array_equal(load_forecaster(set_checkpoint).forecast([req])[0].tokens, out.tokens)
+
+
 def test_a_guided_request_gets_the_guided_policy(forecaster, attached, tiny_reach_checkpoint, capsys):
     # The set generator cannot guide: it draws the unguided requests (the default, scale 0), and a request that
     # asks for guidance is answered by the bundle's guided policy, as the bundle without the generator answers.
@@ -216,10 +251,13 @@ def test_the_cli_trains_a_set_generator_and_refuses_bad_draws(tiny_reach_checkpo
             "--out", str(tmp_path / "s")]
     assert main(base + ["--draws", "0"]) == 2
     assert "--draws" in capsys.readouterr().err and not (tmp_path / "s").exists()
+    assert main(base + ["--hidden", "0"]) == 2
+    assert "--hidden" in capsys.readouterr().err and not (tmp_path / "s").exists()
     assert main(base + ["--epochs", "1", "--max-batches", "2", "--d-model", "16", "--draws", "4", "--horizons", "8",
-                        "--residuals", "meters"]) == 0
+                        "--residuals", "meters", "--hidden", "24", "--fde-weight", "2"]) == 0
     cfg = json.loads((tmp_path / "s" / "manifest.json").read_text())["configs"]["set_generator"]
     assert cfg["draws"] == 4 and cfg["horizons"] == [8] and cfg["speed_scaled"] is False
+    assert cfg["hidden"] == 24 and cfg["fde_weight"] == 2.0
 
 
 def test_the_matrix_form_search_picks_the_codes_of_the_direct_search(forecaster):
