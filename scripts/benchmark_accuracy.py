@@ -204,9 +204,16 @@ ROWS = (
         "folds_new_set_e20", 0.0, _set_generator("_e20", " --epochs 20")),
     Row("set_as2", "best-of-K set generator (20 draws), residuals in step lengths, copies speed-scaled x[1/2, 2]",
         "folds_new_set_as2", 0.0, _set_generator("_as2", " --augment-scale 2")),
+    Row("set_f2", "best-of-K set generator (20 draws), residuals in step lengths, FDE weight 2 in training",
+        "folds_new_set_f2", 0.0, _set_generator("_f2", " --fde-weight 2")),
+    Row("set_ss_s1", "best-of-K set generator (20 draws), residuals in step lengths, training seed 1",
+        "folds_new_set_ss_s1", 0.0, _set_generator("_ss_s1", " --seed 1")),
     Row("set_ss_rep", f"best-of-K set generator, 20 representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} "
         "(selection from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=REP_DRAW,
         selection=SHIPPED_SELECTION),
+    Row("set_f2_rep", f"best-of-K set generator, FDE weight 2 in training, 20 representatives of {REP_DRAW} draws, "
+        f"{SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_f2", 0.0,
+        _set_generator("_f2", " --fde-weight 2"), draw=REP_DRAW, selection=SHIPPED_SELECTION),
     Row("set_ss_rep500", f"best-of-K set generator, 20 representatives of 500 draws, {SHIPPED_SELECTION} (selection "
         "from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=500, selection=SHIPPED_SELECTION),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,

@@ -72,8 +72,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help=f"values tried (default: {DEFAULT_VALUES})")
     p.add_argument("--noise-scale", type=float, default=None,
                    help="with --setting guidance_scale: the start-noise scale of every cell (default: the bundle's)")
+    p.add_argument("--draw", type=int, default=0,
+                   help="other settings: every cell returns 20 representatives of this many samples (0: i.i.d.)")
     p.add_argument("--selection", default=None, choices=SELECTIONS,
-                   help="with --setting draw: how the representatives are chosen (default: the bundle's)")
+                   help="with --setting draw or --draw: how the representatives are chosen (default: the bundle's)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="base seeds")
     p.add_argument("--max-instants", type=int, default=100, help="evenly spaced val instants per checkpoint")
     p.add_argument("--num-samples", type=int, default=20)
@@ -89,8 +91,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--values must all be > 0 for the noise scale")
     if any(not v >= 0 for v in args.values):
         p.error("--values must all be >= 0")
-    if args.selection is not None and args.setting != "draw":
-        p.error("--selection is only for --setting draw")
+    if args.draw and (args.setting == "draw" or args.draw < args.num_samples):
+        p.error(f"--draw is >= --num-samples ({args.num_samples}), and not with --setting draw")
+    if args.selection is not None and args.setting != "draw" and not args.draw:
+        p.error("--selection is only for --setting draw or with --draw")
     if args.setting == "draw":
         if any(v != int(v) or v < args.num_samples for v in args.values):
             p.error(f"--values must be whole numbers of samples >= --num-samples ({args.num_samples}) for draw")
@@ -116,18 +120,19 @@ def cell_key(name: str, bundle: str, value: float, seed: int, args: argparse.Nam
         return (f"{name}|{bundle}|draw={value:g}|selection={args.selection or 'bundle'}|seed={seed}|"
                 f"instants={args.max_instants}")
     ns = "bundle" if args.noise_scale is None else f"{args.noise_scale:g}"
-    return f"{name}|{bundle}|guidance={value:g}|noise={ns}|seed={seed}|instants={args.max_instants}"
+    pool = f"|draw={args.draw}|selection={args.selection or 'bundle'}" if args.draw else ""
+    return f"{name}|{bundle}|guidance={value:g}|noise={ns}{pool}|seed={seed}|instants={args.max_instants}"
 
 
 def val_cell(fc, scene: str, value: float, seed: int, args: argparse.Namespace) -> dict:
     """minADE/minFDE@K and sample feasibility of one checkpoint on its val instants at one value and base seed."""
-    guidance, draw = None, 0
+    guidance, draw = None, args.draw
+    if args.selection is not None:
+        fc.inference = dataclasses.replace(fc.inference, selection=args.selection)
     if args.setting in ("noise_scale", "set_noise_scale"):
         fc.inference = dataclasses.replace(fc.inference, **{args.setting: value})
     elif args.setting == "draw":
         draw = int(value)
-        if args.selection is not None:
-            fc.inference = dataclasses.replace(fc.inference, selection=args.selection)
     else:
         guidance = value
         if args.noise_scale is not None:
@@ -204,13 +209,16 @@ def report(meta: dict, table: dict, names: list[str], args: argparse.Namespace) 
     """The markdown table of every value, per checkpoint and on average, with the chosen one marked."""
     what = SETTINGS[args.setting]
     sampler = f"DDIM-{args.ddim_steps}" if args.ddim_steps else "the bundle's sampler"
-    if args.setting == "draw":
-        held = f"the bundle's default guidance, representatives chosen by {args.selection or 'the bundle selection'}"
-    elif args.setting in ("noise_scale", "set_noise_scale"):
+    chosen_by = f"representatives chosen by {args.selection or 'the bundle selection'}"
+    if args.setting in ("noise_scale", "set_noise_scale", "draw"):
         held = "the bundle's default guidance"
     else:
         held = ("the bundle's start-noise scale" if args.noise_scale is None
                 else f"start-noise scale {args.noise_scale:g}")
+    if args.setting == "draw":
+        held += f", {chosen_by}"
+    elif args.draw:
+        held += f", {args.num_samples} of {args.draw} samples, {chosen_by}"
     lines = [f"# The sampler's {what}, chosen on the val split (generated)", "",
              f"Command: `{meta['command']}`  ",
              f"Commit {meta['commit']}, {meta['machine']}, {meta['date']}, {meta['seconds']} s for this invocation. "
