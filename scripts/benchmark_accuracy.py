@@ -136,6 +136,12 @@ class Row:
                                                noise_scale=self.noise_scale)
 
 
+def _set_row(suffix: str, what: str, options: str) -> Row:
+    """A set-generator ablation: the shipped recipe with ``options``; row set<suffix>, folds folds_new_set<suffix>."""
+    return Row(f"set{suffix}", f"best-of-K set generator (20 draws), residuals in step lengths, {what}",
+               f"folds_new_set{suffix}", 0.0, _set_generator(suffix, options))
+
+
 ROWS = (
     Row("cv", "CV (constant velocity)", curve=False),
     Row("cvs", "CV-S (σ = 25°)", curve=True),
@@ -198,16 +204,13 @@ ROWS = (
         "training", "folds_new_set_h12", 0.0, _set_generator("_h12", " --horizons 12")),
     Row("set_ss", "best-of-K set generator (20 draws), residuals in step lengths, new recipe's codec, context and "
         "windows", "folds_new_set_ss", 0.0, _set_generator("_ss")),
-    Row("set_h512", "best-of-K set generator (20 draws), residuals in step lengths, hidden width 512",
-        "folds_new_set_h512", 0.0, _set_generator("_h512", " --hidden 512")),
-    Row("set_e20", "best-of-K set generator (20 draws), residuals in step lengths, 20 epochs",
-        "folds_new_set_e20", 0.0, _set_generator("_e20", " --epochs 20")),
-    Row("set_as2", "best-of-K set generator (20 draws), residuals in step lengths, copies speed-scaled x[1/2, 2]",
-        "folds_new_set_as2", 0.0, _set_generator("_as2", " --augment-scale 2")),
-    Row("set_f2", "best-of-K set generator (20 draws), residuals in step lengths, FDE weight 2 in training",
-        "folds_new_set_f2", 0.0, _set_generator("_f2", " --fde-weight 2")),
-    Row("set_ss_s1", "best-of-K set generator (20 draws), residuals in step lengths, training seed 1",
-        "folds_new_set_ss_s1", 0.0, _set_generator("_ss_s1", " --seed 1")),
+    _set_row("_h512", "hidden width 512", " --hidden 512"),
+    _set_row("_e20", "20 epochs", " --epochs 20"),
+    _set_row("_as2", "copies speed-scaled x[1/2, 2]", " --augment-scale 2"),
+    _set_row("_f2", "FDE weight 2 in training", " --fde-weight 2"),
+    _set_row("_ss_s1", "training seed 1", " --seed 1"),
+    _set_row("_h128", "hidden width 128", " --hidden 128"),
+    _set_row("_e8", "8 epochs", " --epochs 8"),
     Row("set_ss_rep", f"best-of-K set generator, 20 representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} "
         "(selection from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=REP_DRAW,
         selection=SHIPPED_SELECTION),
