@@ -92,6 +92,21 @@ def kept_draws(draws: np.ndarray, histories: list[np.ndarray], num_samples: int,
     return draws[np.arange(a)[:, None], idx], weights
 
 
+def set_generator_tokens(model: SetGenerator, feats: torch.Tensor, req: SceneRequest, num_tokens: int,
+                         table: np.ndarray, geo: ChunkGeometry, inference: InferenceConfig,
+                         feasibility) -> tuple[np.ndarray, np.ndarray]:
+    """Tokens ``(A * num_samples, num_tokens)``, agent-major, and weights (A, num_samples) of one request the set
+    generator answers: its ``drawn`` draws per agent from the request's seed, the kept ones (``kept_draws``)
+    encoded. feats (A, obs, F) are the request's agents' history features; ``feasibility`` as ``kept_draws``.
+    Our Forecaster and the set-generator checkpoints (``model.baselines``) both answer through this."""
+    gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
+    z = set_noise(gen, len(req.histories), req.drawn, model.cfg.noise_dim, inference.set_noise_scale)
+    draws = draw_world(model, feats, z, req.histories, num_tokens * geo.chunk_steps, geo.min_step)
+    kept, weights = kept_draws(draws, req.histories, req.num_samples, feasibility,
+                               selection_method(inference.selection))
+    return encode_draws(kept, req.histories, num_tokens, table, geo, inference.set_beam), weights
+
+
 @dataclass(frozen=True)
 class EncodeItem:
     history: np.ndarray  # (T, 2)
@@ -332,15 +347,11 @@ class Forecaster(CodecCalls):
 
     def _set_forecast_group(self, reqs: list[SceneRequest], tau: int) -> list[SceneForecast]:
         """The forecasts of requests whose samples the set generator draws (each from its request's seed)."""
-        model, hists, counts, tokens, weights = self.set_generator, [], [], [], []
-        selection = selection_method(self.inference.selection)
+        hists, counts, tokens, weights = [], [], [], []
         for req in reqs:
-            gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
-            z = set_noise(gen, len(req.histories), req.drawn, model.cfg.noise_dim, self.inference.set_noise_scale)
-            draws = draw_world(model, self._features(req), z, req.histories, tau * self.geo.chunk_steps,
-                               self.geo.min_step)
-            kept, w = kept_draws(draws, req.histories, req.num_samples, self.feasibility, selection)
-            tokens.append(encode_draws(kept, req.histories, tau, self.table, self.geo, self.inference.set_beam))
+            t, w = set_generator_tokens(self.set_generator, self._features(req), req, tau, self.table, self.geo,
+                                        self.inference, self.feasibility)
+            tokens.append(t)
             weights.append(w)
             hists.extend(h for h in req.histories for _ in range(req.num_samples))
             counts.append((len(req.histories), req.num_samples))

@@ -58,6 +58,7 @@ SETTINGS = {"noise_scale": "start-noise scale", "guidance_scale": "guidance scal
 DEFAULT_VALUES = {"noise_scale": [1.0, 1.15, 1.3, 1.45, 1.6], "guidance_scale": [0.0, 0.5, 1.0, 2.0, 3.0],
                   "set_noise_scale": [0.8, 0.9, 1.0, 1.1, 1.2], "draw": [20, 200, 500, 1000]}
 DRAW_TOLERANCE = 0.01  # --setting draw: the smallest M within this share of the lowest minADE + minFDE
+COLUMNS = ("ade", "fde", "endpoint_spread", "sample_feasibility", "seconds")  # averaged per value
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -186,9 +187,6 @@ def main(argv: list[str] | None = None) -> int:
     (out / f"{args.setting}.md").write_text(report(meta, table, list(bundles), args) + "\n")
     print(report(meta, table, list(bundles), args))
     return 0
-
-
-COLUMNS = ("ade", "fde", "endpoint_spread", "sample_feasibility", "seconds")
 
 
 def choose(table: dict, setting: str) -> float:

@@ -20,11 +20,10 @@ from model.codec.chunking import ChunkGeometry, decode_from, start_frames
 from model.codec.haq import HAQCodec
 from model.config import CodecConfig
 from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
-from model.forecaster import CodecCalls, SceneForecast, SceneRequest, kept_draws, scene_forecast
+from model.forecaster import CodecCalls, SceneForecast, SceneRequest, scene_forecast, set_generator_tokens
 from model.info import ModelInfo
-from model.representatives import selection_method
 from model.set_generator import KIND as SET_KIND
-from model.set_generator import SetGenerator, SetGeneratorConfig, draw_world, encode_draws, set_noise
+from model.set_generator import SetGenerator, SetGeneratorConfig
 
 
 class DiffusionBCForecaster(BaselineForecaster):
@@ -153,14 +152,9 @@ class SetGeneratorForecaster(TokenBaselineForecaster, CodecCalls):
         return cfg.max_steps // chunk_steps
 
     def _forecast_one(self, req: SceneRequest) -> SceneForecast:
-        # The representatives are chosen among the continuous draws before encoding (``kept_draws``).
-        gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
-        z = set_noise(gen, len(req.histories), req.drawn, self.model.cfg.noise_dim, self.inference.set_noise_scale)
-        draws = draw_world(self.model, self.features(req), z, req.histories, req.num_tokens * self.geo.chunk_steps,
-                           self.geo.min_step)
-        kept, weights = kept_draws(draws, req.histories, req.num_samples, self.feasibility,
-                                   selection_method(self.inference.selection))
-        tokens = encode_draws(kept, req.histories, req.num_tokens, self.table, self.geo, self.inference.set_beam)
+        # The representatives are chosen among the continuous draws before encoding, as our Forecaster does.
+        tokens, weights = set_generator_tokens(self.model, self.features(req), req, req.num_tokens, self.table,
+                                               self.geo, self.inference, self.feasibility)
         hists = [h for h in req.histories for _ in range(req.num_samples)]
         traj = decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo)
         return scene_forecast(traj, tokens, self.feasibility(hists, traj), req, weights=weights)
