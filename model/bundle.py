@@ -44,6 +44,7 @@ from model.set_generator import SET_GENERATOR_ADDED_KEYS, SetGenerator, SetGener
 
 REACH_FILE = "reach.safetensors"
 SET_GENERATOR_FILE = "set_generator.safetensors"  # the best-of-K set generator's weights, when one is attached
+MEMBERS_KEY = "set_generator_members"  # configs key: how many set generators the file holds (absent: 1)
 BUNDLE_TOKEN = "<bundle>"  # stands for the bundle's own directory in a recorded command line
 
 
@@ -88,7 +89,13 @@ class LoadedModel:
     reach_cfg: ReachConfig | None
     reach_tensors: dict[str, torch.Tensor] | None
     inference: InferenceConfig
-    set_generator: SetGenerator | None = None  # the best-of-K set generator, when one was attached
+    # The best-of-K set generators (members of one ensemble, trained alike from different seeds), when attached.
+    set_generators: tuple[SetGenerator, ...] = ()
+
+    @property
+    def set_generator(self) -> SetGenerator | None:
+        """The first set generator, or None when none was attached."""
+        return self.set_generators[0] if self.set_generators else None
 
     @property
     def identity(self) -> str:
@@ -182,12 +189,26 @@ def load_model(path: str | Path) -> LoadedModel:
         reach_cfg = config_of(manifest, "reach", ReachConfig, path)
         reach_tensors = load_tensors(path, manifest, REACH_FILE)
     check_generator(inference, manifest["configs"], path)
-    set_generator = None
+    set_generators = ()
     if "set_generator" in manifest["configs"]:
-        set_generator = SetGenerator(config_of(manifest, "set_generator", SetGeneratorConfig, path))
-        _load_state(set_generator, load_tensors(path, manifest, SET_GENERATOR_FILE), "set generator", path)
-        set_generator.eval()
-    return LoadedModel(path, manifest, data_cfg, codec, policy, reach_cfg, reach_tensors, inference, set_generator)
+        cfg = config_of(manifest, "set_generator", SetGeneratorConfig, path)
+        count = manifest["configs"].get(MEMBERS_KEY, 1)  # absent: the bundles of one generator written before
+        if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+            raise CheckpointError(f"checkpoint {path}: {MEMBERS_KEY} must be an integer >= 1, got {count!r}")
+        state = load_tensors(path, manifest, SET_GENERATOR_FILE)
+        set_generators = tuple(SetGenerator(cfg) for _ in range(count))
+        for i, member in enumerate(set_generators):
+            _load_state(member, member_state(state, i), f"set generator {i}", path)
+            member.eval()
+    return LoadedModel(path, manifest, data_cfg, codec, policy, reach_cfg, reach_tensors, inference, set_generators)
+
+
+def member_state(state: dict[str, torch.Tensor], index: int) -> dict[str, torch.Tensor]:
+    """Member ``index``'s tensors of a set-generator file: the first member's keys are unprefixed (as a file of
+    one generator has them), member i's start with ``member<i>.``."""
+    if index == 0:
+        return {k: v for k, v in state.items() if not k.startswith("member")}
+    return prefixed(state, f"member{index}")
 
 
 def _updated_inference(manifest: dict[str, Any], changes: dict[str, Any], path: str | Path) -> dict[str, Any]:
@@ -233,29 +254,41 @@ def add_reach(path: str | Path, reach_cfg: ReachConfig, cache: dict[str, Any], c
     return rewrite_bundle(path, body, files={REACH_FILE: tensors})
 
 
-def attach_set_generator(path: str | Path, model: SetGenerator, codec_state: dict[str, torch.Tensor],
-                         metrics: dict[str, Any], changes: dict[str, Any] | None = None,
+def attach_set_generator(path: str | Path, members: list[SetGenerator], codec_state: dict[str, torch.Tensor],
+                         metrics: list[dict[str, Any]], changes: dict[str, Any] | None = None,
                          step: BuildStep | None = None, out: str | Path | None = None) -> Path:
-    """Rewrite bundle ``path`` (to ``out``, default in place) with the set generator ``model``
-    (``set_generator.safetensors``).
+    """Rewrite bundle ``path`` (to ``out``, default in place) with the set generators ``members``
+    (``set_generator.safetensors``), replacing any it had. Several are members of one ensemble: each draw is
+    made by one of them (``model.set_generator.DrawPlan``), so they must share one config (seeds may differ).
 
-    ``codec_state`` is the codec the set generator was trained over: it must be this bundle's, tensor for tensor,
-    since the draws are served as this codec's tokens. ``metrics`` go into ``metrics.set_generator``; ``changes``
-    updates the inference config at the same time (for example ``generator="set"``).
+    ``codec_state`` is the codec they were trained over: it must be this bundle's, tensor for tensor, since the
+    draws are served as this codec's tokens. ``metrics`` (one per member) go into ``metrics.set_generator``
+    (the first's, with all of them under ``members`` when there are several); ``changes`` updates the
+    inference config at the same time (for example ``generator="set"``).
     """
+    if not members or len(metrics) != len(members):
+        raise ValueError("attach at least one set generator, with one metrics record each")
+    cfg = members[0].cfg
+    if any(m.cfg != cfg for m in members):
+        raise ValueError("the set generators of one ensemble must share one config (only their seeds may differ)")
     loaded = load_model(path)
-    if model.cfg.context_dim != loaded.data_cfg.context_dim or model.cfg.obs_steps != loaded.data_cfg.obs_steps:
-        raise ValueError(f"the set generator reads {model.cfg.obs_steps} steps of {model.cfg.context_dim} context "
+    if cfg.context_dim != loaded.data_cfg.context_dim or cfg.obs_steps != loaded.data_cfg.obs_steps:
+        raise ValueError(f"the set generator reads {cfg.obs_steps} steps of {cfg.context_dim} context "
                          f"values; bundle {path} has {loaded.data_cfg.obs_steps} of {loaded.data_cfg.context_dim}")
-    if loaded.policy is not None and model.cfg.max_steps < loaded.policy.cfg.max_tokens * loaded.codec.cfg.chunk_steps:
-        raise ValueError(f"the set generator draws {model.cfg.max_steps} steps, fewer than the policy's "
+    if loaded.policy is not None and cfg.max_steps < loaded.policy.cfg.max_tokens * loaded.codec.cfg.chunk_steps:
+        raise ValueError(f"the set generator draws {cfg.max_steps} steps, fewer than the policy's "
                          f"{loaded.policy.cfg.max_tokens} tokens of {loaded.codec.cfg.chunk_steps} steps")
     own = loaded.codec.state_dict()
     if own.keys() != codec_state.keys() or any(not torch.equal(own[k], codec_state[k]) for k in own):
         raise ValueError(f"the set generator was trained over another codec than the one of bundle {path}")
     manifest = loaded.manifest
-    configs = dict(manifest["configs"], set_generator=to_dict(model.cfg))
+    configs = {k: v for k, v in manifest["configs"].items() if k != MEMBERS_KEY}
+    configs["set_generator"] = to_dict(cfg)
+    if len(members) > 1:
+        configs[MEMBERS_KEY] = len(members)
     inference = _updated_inference(dict(manifest, configs=configs), changes or {}, path)
+    record = dict(metrics[0], members=metrics) if len(members) > 1 else metrics[0]
     body = dict(manifest, configs=dict(configs, inference=inference), build=build_history(manifest, step),
-                metrics=dict(manifest.get("metrics", {}), set_generator=metrics))
-    return rewrite_bundle(path, body, out, files={SET_GENERATOR_FILE: dict(model.state_dict())})
+                metrics=dict(manifest.get("metrics", {}), set_generator=record))
+    tensors = {(f"member{i}.{k}" if i else k): v for i, m in enumerate(members) for k, v in m.state_dict().items()}
+    return rewrite_bundle(path, body, out, files={SET_GENERATOR_FILE: tensors})

@@ -182,7 +182,8 @@ FINAL_TOKENS = ("threshold", "sample")
 # Inference keys added to format 2 after bundles were written with it, and the value that is what those
 # bundles did (frozen here, not today's default): a manifest without such a key reads as that value.
 INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0, "compile_guidance": False,
-                                        "generator": "policy", "set_beam": 4, "set_noise_scale": 1.0}
+                                        "generator": "policy", "set_beam": 4, "set_noise_scale": 1.0,
+                                        "set_mirror": False}
 # What draws a forecast's samples: the token diffusion policy (the paper; guided by the reachable sets), or the
 # bundle's best-of-K set generator (model.set_generator; one network pass per draw, no guidance).
 GENERATORS = ("policy", "set")
@@ -232,6 +233,11 @@ class InferenceConfig:
     # /v1/encode's): 4 gave the minADE of 16 at a third of the time (scripts/results/set_generator/).
     set_beam: int = 4
     set_noise_scale: float = 1.0  # std of the set generator's noise z (1: as it was trained)
+    # Each set-generator draw is made, with probability 1/2, in the mirrored world (y -> -y) and mirrored back:
+    # the draws then come from the generator made mirror-symmetric. A generator trained on a few recordings
+    # (half of their rotated copies mirrored) keeps a left/right bias that a mirror-image scene does not share.
+    # Off for requests that send their own contexts (context_source "caller"): those cannot be mirrored.
+    set_mirror: bool = False
 
     def __post_init__(self):
         problems = list(_inference_problems(self))
@@ -309,7 +315,7 @@ def _inference_problems(c: InferenceConfig):
         value = getattr(c, name)
         if not _is_int(value) or value < low:
             checks.append(f"{name} must be an integer >= {low}, got {value!r}")
-    for name in ("compile", "compile_guidance"):
+    for name in ("compile", "compile_guidance", "set_mirror"):
         if not isinstance(getattr(c, name), bool):
             checks.append(f"{name} must be true or false, got {getattr(c, name)!r}")
     return [p for p in checks if p]

@@ -26,7 +26,7 @@ from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
 from model.info import ModelInfo, bundle_info
 from model.representatives import SELECTION, choose, select, selection_method
 from model.scene import scene_features
-from model.set_generator import SetGenerator, draw_world, encode_draws, set_noise
+from model.set_generator import DrawPlan, SetGenerator, draw_world_plan, encode_draws
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default"
 logger = logging.getLogger("reachcast.model")
@@ -92,16 +92,22 @@ def kept_draws(draws: np.ndarray, histories: list[np.ndarray], num_samples: int,
     return draws[np.arange(a)[:, None], idx], weights
 
 
-def set_generator_tokens(model: SetGenerator, feats: torch.Tensor, req: SceneRequest, num_tokens: int,
+def set_generator_tokens(members: tuple[SetGenerator, ...], features, req: SceneRequest, num_tokens: int,
                          table: np.ndarray, geo: ChunkGeometry, inference: InferenceConfig,
                          feasibility) -> tuple[np.ndarray, np.ndarray]:
     """Tokens ``(A * num_samples, num_tokens)``, agent-major, and weights (A, num_samples) of one request the set
-    generator answers: its ``drawn`` draws per agent from the request's seed, the kept ones (``kept_draws``)
-    encoded. feats (A, obs, F) are the request's agents' history features; ``feasibility`` as ``kept_draws``.
+    generator answers: its ``drawn`` draws per agent from the request's seed (``DrawPlan``: each by one of the
+    ``members``, mirrored where ``inference.set_mirror`` says), the kept ones (``kept_draws``) encoded.
+    ``features`` maps a request to its agents' history features (A, obs, F) (the caller's own, so that a
+    mirrored world is featurised as the request is); ``feasibility`` as ``kept_draws``.
     Our Forecaster and the set-generator checkpoints (``model.baselines``) both answer through this."""
     gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
-    z = set_noise(gen, len(req.histories), req.drawn, model.cfg.noise_dim, inference.set_noise_scale)
-    draws = draw_world(model, feats, z, req.histories, num_tokens * geo.chunk_steps, geo.min_step)
+    # A caller's own contexts cannot be mirrored: such a request is drawn in its own world only.
+    mirror = inference.set_mirror and req.contexts is None
+    plan = DrawPlan.draw(gen, len(req.histories), req.drawn, members[0].cfg.noise_dim, inference.set_noise_scale,
+                         len(members), mirror)
+    draws = draw_world_plan(members, lambda hists: features(dataclasses.replace(req, histories=hists)), plan,
+                            req.histories, num_tokens * geo.chunk_steps, geo.min_step)
     kept, weights = kept_draws(draws, req.histories, req.num_samples, feasibility,
                                selection_method(inference.selection))
     return encode_draws(kept, req.histories, num_tokens, table, geo, inference.set_beam), weights
@@ -304,8 +310,13 @@ class Forecaster(CodecCalls):
 
     @property
     def set_generator(self) -> SetGenerator | None:
-        """The set generator that draws unguided requests' samples, or None when the policy draws them all."""
-        return self.model.set_generator if self.inference.generator == "set" else None
+        """The (first) set generator that draws unguided requests' samples, or None when the policy draws them all."""
+        return self.set_generators[0] if self.set_generators else None
+
+    @property
+    def set_generators(self) -> tuple[SetGenerator, ...]:
+        """The set generators (members) that draw unguided requests' samples; () when the policy draws them all."""
+        return self.model.set_generators if self.inference.generator == "set" else ()
 
     def _drawn_by_set(self, req: SceneRequest) -> bool:
         return self.set_generator is not None and req.guidance_scale == 0
@@ -349,7 +360,7 @@ class Forecaster(CodecCalls):
         """The forecasts of requests whose samples the set generator draws (each from its request's seed)."""
         hists, counts, tokens, weights = [], [], [], []
         for req in reqs:
-            t, w = set_generator_tokens(self.set_generator, self._features(req), req, tau, self.table, self.geo,
+            t, w = set_generator_tokens(self.set_generators, self._features, req, tau, self.table, self.geo,
                                         self.inference, self.feasibility)
             tokens.append(t)
             weights.append(w)

@@ -21,6 +21,11 @@ train the generator for the best of K from the start (MoFlow's IMLE student, LED
    tokens, so that every trajectory is ``decode`` of its tokens (API.md) and the reachable sets score it as
    they score the policy's. With ``draw`` M > K the representatives are chosen among the M continuous draws
    before encoding (``model.forecaster.kept_draws``), so only the K returned draws pay for the search.
+5. Ensemble and mirror symmetry (``DrawPlan``, ``draw_world_plan``): a bundle may hold several generators
+   trained alike from different seeds (members); each draw is made by one member drawn at random and, with
+   ``inference.set_mirror``, with probability 1/2 in the mirrored world and mirrored back. Trained on a few
+   recordings, one generator keeps a seed's quirks and a left/right bias; the mixture averages them out, and
+   its draws are still independent given the history.
 """
 
 from __future__ import annotations
@@ -153,6 +158,53 @@ def draw_world(model: SetGenerator, feats: torch.Tensor, z: torch.Tensor, histor
         origin, heading = agent_frame(np.stack([histories[i] for i in idx]), min_step)
         world[idx] = from_frame(local[idx], origin[:, None], heading[:, None])
     return world
+
+
+MIRROR = np.array([1.0, -1.0])  # the mirror y -> -y; any axis would do, the agent frame removes rotations
+
+
+@dataclass(frozen=True)
+class DrawPlan:
+    """How each of one request's draws is made: its noise, the member that makes it, and in which world."""
+
+    z: torch.Tensor  # (A, K, noise_dim)
+    member: np.ndarray  # (A, K) int: the ensemble member that makes the draw
+    mirrored: np.ndarray  # (A, K) bool: made in the mirrored world and mirrored back
+
+    @classmethod
+    def draw(cls, gen: torch.Generator, agents: int, draws: int, noise_dim: int, scale: float, members: int,
+             mirror: bool) -> DrawPlan:
+        """Noise times ``scale``; each draw's member uniform over ``members``, and mirrored with probability 1/2
+        when ``mirror``. Drawn in that order from ``gen``: one unmirrored member uses the stream as before."""
+        z = set_noise(gen, agents, draws, noise_dim, scale)
+        mirrored = (torch.rand((agents, draws), generator=gen) < 0.5).numpy() if mirror else \
+            np.zeros((agents, draws), bool)
+        member = torch.randint(members, (agents, draws), generator=gen).numpy() if members > 1 else \
+            np.zeros((agents, draws), np.int64)
+        return cls(z, member, mirrored)
+
+
+def draw_world_plan(members: tuple[SetGenerator, ...], features, plan: DrawPlan, histories: list[np.ndarray],
+                    steps: int, min_step: float) -> np.ndarray:
+    """World-frame draws ``(A, K, steps, 2)`` made as ``plan`` says.
+
+    ``features`` maps histories (A of (T_i, 2)) to their features (A, obs, F); the mirrored world is the
+    histories times MIRROR, featurised the same way, and its draws are mirrored back. Each draw is one
+    member's, in one world, from its own z: the draws stay independent given the history, and with several
+    members or the mirror they come from the mixture (the ensemble, or the generator made mirror-symmetric).
+    """
+    out = np.empty((*plan.z.shape[:2], steps, 2))
+    for mirrored in (False, True):
+        if not (plan.mirrored == mirrored).any():
+            continue
+        hists = [h * MIRROR for h in histories] if mirrored else histories
+        feats = features(hists)
+        for j, model in enumerate(members):
+            use = (plan.member == j) & (plan.mirrored == mirrored)
+            if use.any():
+                world = draw_world(model, feats, plan.z, hists, steps, min_step)
+                out[use] = (world * MIRROR if mirrored else world)[use]
+    return out
 
 
 def encode_draws(world: np.ndarray, histories: list[np.ndarray], num_tokens: int, table: np.ndarray,

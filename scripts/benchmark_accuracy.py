@@ -112,6 +112,15 @@ def _set_generator(suffix: str = "", options: str = "", codec: str = "folds_new"
         "{codec}", codec)
 
 
+# The ensemble of the shipped recipe's two training seeds (folds_setgen_ss and folds_setgen_ss_s1), both
+# attached to one copy of the fold (attach-set-generator --from A B): each draw is made by one of them.
+_SET_ENSEMBLE = (_SET_TRAIN.replace("{suffix}", "_ss").replace("{options}", "") + " && "
+                 + _SET_TRAIN.replace("{suffix}", "_ss_s1").replace("{options}", " --seed 1") + " && "
+                 + _SET_ATTACH.replace("{suffix}", "_ss").replace(
+                     "/{scene} --generator", "/{scene} {root}/folds_setgen_ss_s1/{scene} --generator")
+                 ).replace("{codec}", "folds_new")
+
+
 @dataclass(frozen=True)
 class Row:
     key: str  # short name for --rows
@@ -125,11 +134,14 @@ class Row:
     final_tokens: str = "threshold"  # our sampler's last step (InferenceConfig.final_tokens)
     noise_scale: float = 1.0  # our sampler's start-noise std (InferenceConfig.noise_scale), chosen on val
     selection: str = ""  # how representatives are chosen (InferenceConfig.selection) with draw; "": the fold's
+    set_mirror: bool = False  # the set generator made mirror-symmetric (InferenceConfig.set_mirror)
 
     def configure(self, fc) -> None:
         """Set this row's sampler on a loaded model (rows sharing a fold share it); baselines have none."""
         if self.selection:
             fc.inference = dataclasses.replace(fc.inference, selection=self.selection)
+        if hasattr(fc, "inference"):  # every row sets it: rows sharing a fold must not inherit another's
+            fc.inference = dataclasses.replace(fc.inference, set_mirror=self.set_mirror)
         if hasattr(fc, "ddim_steps"):  # our Forecaster
             fc.ddim_steps = self.ddim_steps or None
             fc.inference = dataclasses.replace(fc.inference, final_tokens=self.final_tokens,
@@ -219,6 +231,23 @@ ROWS = (
         _set_generator("_f2", " --fde-weight 2"), draw=REP_DRAW, selection=SHIPPED_SELECTION),
     Row("set_ss_rep500", f"best-of-K set generator, 20 representatives of 500 draws, {SHIPPED_SELECTION} (selection "
         "from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=500, selection=SHIPPED_SELECTION),
+    Row("set_ss_mirror", "best-of-K set generator (20 draws), mirror-symmetric (each draw mirrored with p = 1/2)",
+        "folds_new_set_ss", 0.0, _set_generator("_ss"), set_mirror=True),
+    Row("set_ss_s1_mirror", "best-of-K set generator (20 draws), training seed 1, mirror-symmetric",
+        "folds_new_set_ss_s1", 0.0, _set_generator("_ss_s1", " --seed 1"), set_mirror=True),
+    Row("set_ss_rep_mirror", f"best-of-K set generator, mirror-symmetric, 20 representatives of {REP_DRAW} draws, "
+        f"{SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"),
+        draw=REP_DRAW, selection=SHIPPED_SELECTION, set_mirror=True),
+    Row("set_ens", "best-of-K set generator (20 draws), ensemble of training seeds 0 and 1", "folds_new_set_ens", 0.0,
+        _SET_ENSEMBLE),
+    Row("set_ens_mirror", "best-of-K set generator (20 draws), ensemble of training seeds 0 and 1, mirror-symmetric",
+        "folds_new_set_ens", 0.0, _SET_ENSEMBLE, set_mirror=True),
+    Row("set_ens_rep", f"best-of-K set generator, ensemble of training seeds 0 and 1, 20 representatives of "
+        f"{REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ens", 0.0, _SET_ENSEMBLE,
+        draw=REP_DRAW, selection=SHIPPED_SELECTION),
+    Row("set_ens_rep_mirror", f"best-of-K set generator, ensemble of training seeds 0 and 1, mirror-symmetric, 20 "
+        f"representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ens",
+        0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SHIPPED_SELECTION, set_mirror=True),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),
     Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),

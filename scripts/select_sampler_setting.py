@@ -2,6 +2,7 @@
 
 ``--setting noise_scale`` (default): ``InferenceConfig.noise_scale``, the std of the reverse loop's start
 noise. ``--setting set_noise_scale``: the std of the set generator's noise z (``generator: "set"`` bundles).
+``--setting set_mirror``: whether the set generator is made mirror-symmetric (values 0 and 1).
 ``--setting guidance_scale``: the reachability guidance scale s of the request (the bundle's
 ``default_guidance_scale``), at the bundle's noise scale or ``--noise-scale``. ``--setting draw``: the number
 M of samples drawn per agent, of which the 20 representatives are returned (the request's ``draw``, with the
@@ -54,9 +55,11 @@ from model.representatives import SELECTIONS
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SETTINGS = {"noise_scale": "start-noise scale", "guidance_scale": "guidance scale",
-            "set_noise_scale": "set generator's noise scale", "draw": "draw (samples drawn per agent)"}
+            "set_noise_scale": "set generator's noise scale", "draw": "draw (samples drawn per agent)",
+            "set_mirror": "set generator made mirror-symmetric (1: on)"}
 DEFAULT_VALUES = {"noise_scale": [1.0, 1.15, 1.3, 1.45, 1.6], "guidance_scale": [0.0, 0.5, 1.0, 2.0, 3.0],
-                  "set_noise_scale": [0.8, 0.9, 1.0, 1.1, 1.2], "draw": [20, 200, 500, 1000]}
+                  "set_noise_scale": [0.8, 0.9, 1.0, 1.1, 1.2], "draw": [20, 200, 500, 1000],
+                  "set_mirror": [0.0, 1.0]}
 DRAW_TOLERANCE = 0.01  # --setting draw: the smallest M within this share of the lowest minADE + minFDE
 COLUMNS = ("ade", "fde", "endpoint_spread", "sample_feasibility", "seconds")  # averaged per value
 
@@ -99,6 +102,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if args.setting == "draw":
         if any(v != int(v) or v < args.num_samples for v in args.values):
             p.error(f"--values must be whole numbers of samples >= --num-samples ({args.num_samples}) for draw")
+    elif args.setting == "set_mirror" and sorted(set(args.values)) != [0.0, 1.0]:
+        p.error("--values are 0 (off) and 1 (on) for set_mirror")
     elif 1.0 not in args.values:
         p.error("--values must include 1.0, the reference (the model's own prior; the default guidance scale)")
     if args.noise_scale is not None and (args.setting != "guidance_scale" or not args.noise_scale > 0):
@@ -122,6 +127,8 @@ def cell_key(name: str, bundle: str, value: float, seed: int, args: argparse.Nam
                 f"instants={args.max_instants}")
     ns = "bundle" if args.noise_scale is None else f"{args.noise_scale:g}"
     pool = f"|draw={args.draw}|selection={args.selection or 'bundle'}" if args.draw else ""
+    if args.setting == "set_mirror":
+        return f"{name}|{bundle}|set_mirror={value:g}{pool}|seed={seed}|instants={args.max_instants}"
     return f"{name}|{bundle}|guidance={value:g}|noise={ns}{pool}|seed={seed}|instants={args.max_instants}"
 
 
@@ -132,6 +139,8 @@ def val_cell(fc, scene: str, value: float, seed: int, args: argparse.Namespace) 
         fc.inference = dataclasses.replace(fc.inference, selection=args.selection)
     if args.setting in ("noise_scale", "set_noise_scale"):
         fc.inference = dataclasses.replace(fc.inference, **{args.setting: value})
+    elif args.setting == "set_mirror":
+        fc.inference = dataclasses.replace(fc.inference, set_mirror=bool(value))
     elif args.setting == "draw":
         draw = int(value)
     else:
@@ -208,7 +217,7 @@ def report(meta: dict, table: dict, names: list[str], args: argparse.Namespace) 
     what = SETTINGS[args.setting]
     sampler = f"DDIM-{args.ddim_steps}" if args.ddim_steps else "the bundle's sampler"
     chosen_by = f"representatives chosen by {args.selection or 'the bundle selection'}"
-    if args.setting in ("noise_scale", "set_noise_scale", "draw"):
+    if args.setting in ("noise_scale", "set_noise_scale", "draw", "set_mirror"):
         held = "the bundle's default guidance"
     else:
         held = ("the bundle's start-noise scale" if args.noise_scale is None

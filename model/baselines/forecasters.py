@@ -153,7 +153,7 @@ class SetGeneratorForecaster(TokenBaselineForecaster, CodecCalls):
 
     def _forecast_one(self, req: SceneRequest) -> SceneForecast:
         # The representatives are chosen among the continuous draws before encoding, as our Forecaster does.
-        tokens, weights = set_generator_tokens(self.model, self.features(req), req, req.num_tokens, self.table,
+        tokens, weights = set_generator_tokens((self.model,), self.features, req, req.num_tokens, self.table,
                                                self.geo, self.inference, self.feasibility)
         hists = [h for h in req.histories for _ in range(req.num_samples)]
         traj = decode_from(start_frames(hists, self.geo), tokens, self.table, self.geo)

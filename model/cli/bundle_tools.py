@@ -25,8 +25,9 @@ def add_bundle_tool_parsers(sub: argparse._SubParsersAction) -> None:
                        help="add a trained set generator to a bundle (train it with train-baseline --kind "
                        "set-generator --codec-from the bundle)")
     a.add_argument("--checkpoint", required=True, help="checkpoint directory (rewritten atomically)")
-    a.add_argument("--from", dest="source", required=True,
-                   help="the set-generator checkpoint; it must have been trained over this bundle's codec")
+    a.add_argument("--from", dest="sources", required=True, nargs="+", metavar="SOURCE",
+                   help="the set-generator checkpoint, trained over this bundle's codec; several (trained alike "
+                   "from different seeds) make an ensemble, each draw made by one of them")
     a.add_argument("--out", help="write the changed bundle here instead, leaving --checkpoint as it is")
     add_inference_args(a)
     a.set_defaults(func=run_attach_set_generator)
@@ -57,20 +58,29 @@ def run_set_inference(args: argparse.Namespace) -> int:
 
 
 def run_attach_set_generator(args: argparse.Namespace) -> int:
+    import torch
+
     from model.baselines.forecasters import SetGeneratorForecaster
     from model.bundle import attach_set_generator
 
-    source = SetGeneratorForecaster.load(args.source)
-    m = source.manifest
-    metrics = {**m.get("metrics", {}), "trained_from": {"checkpoint_sha256": source.checkpoint_sha256,
-                                                         "train_config": m.get("train_config", {}),
-                                                         "provenance": m.get("provenance", {}),
-                                                         "build": m.get("build", [])}}
+    sources = [SetGeneratorForecaster.load(s) for s in args.sources]
+    metrics = [{**src.manifest.get("metrics", {}),
+                "trained_from": {"checkpoint_sha256": src.checkpoint_sha256,
+                                 "train_config": src.manifest.get("train_config", {}),
+                                 "provenance": src.manifest.get("provenance", {}),
+                                 "build": src.manifest.get("build", [])}} for src in sources]
+    codec = sources[0].codec.state_dict()
+    for name, src in zip(args.sources[1:], sources[1:]):
+        other = src.codec.state_dict()
+        if other.keys() != codec.keys() or any(not torch.equal(codec[k], other[k]) for k in codec):
+            raise ValueError(f"{name} was trained over another codec than {args.sources[0]}")
     changes = inference_changes(args)
     own = args.out or args.checkpoint
-    path = attach_set_generator(args.checkpoint, source.model, source.codec.state_dict(), metrics, changes,
+    path = attach_set_generator(args.checkpoint, [src.model for src in sources], codec, metrics, changes,
                                 build_step(args, own), args.out)
-    print(f"set generator of {args.source} attached to {path}" + (f"; inference settings {changes}" if changes else ""))
+    what = "set generator of " if len(sources) == 1 else f"{len(sources)} set generators (an ensemble) of "
+    settings = f"; inference settings {changes}" if changes else ""
+    print(f"{what}{', '.join(args.sources)} attached to {path}{settings}")
     return 0
 
 

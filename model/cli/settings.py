@@ -49,6 +49,8 @@ HELP = {
     "final_tokens": "last reverse step: threshold the expected bits, or sample each code from the denoiser",
     "noise_scale": "std of the sampler's start noise A_K (1: the model's prior N(0, I))",
     "set_noise_scale": "std of the set generator's noise z (1: as trained)",
+    "set_mirror": "draw half the set generator's samples (each with probability 1/2) in the mirrored world, "
+                  "mirrored back: a mirror-symmetric generator",
     "set_beam": "beam of the search that turns the set generator's draws into tokens",
     "generator": "what draws the samples: the diffusion policy, or the bundle's best-of-K set generator "
                  "(set: also --default-guidance-scale 0 unless given)",

@@ -21,6 +21,7 @@ from model.config import DataConfig, to_dict
 from model.data.synthetic import synthetic_recordings
 from model.data.windows import make_windows
 from model.forecaster import Forecaster, SceneRequest
+from model.frames import agent_frame, to_frame
 from model.loading import load_forecaster
 from model.metrics import constant_velocity, min_ade_fde
 from model.representatives import choose, selection_method
@@ -188,6 +189,108 @@ def test_representatives_are_chosen_among_the_continuous_draws_and_only_they_are
                                    atol=1e-9)
     # The set-generator checkpoint (the benchmarks' form) chooses the same way.
     np.testing.assert_array_equal(load_forecaster(set_checkpoint).forecast([req])[0].tokens, out.tokens)
+
+
+def _lateral_ends(fc: Forecaster, hist: list[np.ndarray], traj: np.ndarray) -> np.ndarray:
+    """Each sample's last point across its agent's heading ``(A, S)`` (> 0: left of the walker)."""
+    origin, heading = agent_frame(np.stack(hist), fc.geo.min_step)
+    return to_frame(traj, origin[:, None], heading[:, None])[..., -1, 1]
+
+
+def test_the_mirror_symmetric_generator_draws_each_future_in_the_world_or_in_its_mirror(attached):
+    # A generator biased to one side: every draw turns left (its last layer's bias alone sets the output).
+    fc = Forecaster.load(attached)
+    last = fc.set_generator.decoder[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([0.0, 1.0] * fc.set_generator.cfg.max_steps))
+    hist = _histories(3, 11)
+    req = SceneRequest(hist, 40, 3, 0.0, 5)
+    plain = fc.forecast([req])[0]
+    assert (_lateral_ends(fc, hist, plain.trajectories) > 0.3).all()
+    fc.inference = dataclasses.replace(fc.inference, set_mirror=True)
+    sym = fc.forecast([req])[0]
+    side = _lateral_ends(fc, hist, sym.trajectories)
+    assert (np.abs(side) > 0.3).all()
+    right = side < 0
+    assert (right.sum(1) >= 8).all() and (right.sum(1) <= 32).all()  # each draw mirrored with p = 1/2 (40 draws)
+    # The draws left unmirrored are the plain generator's, draw for draw (the same noise z from the seed).
+    np.testing.assert_array_equal(sym.tokens[~right], plain.tokens[~right])
+    # The mirrored draw is the mirrored world's draw, mirrored back: the mirrored request's unmirrored draws.
+    mirrored = fc.forecast([dataclasses.replace(req, histories=[h * [1.0, -1.0] for h in hist])])[0]
+    back = mirrored.trajectories * [1.0, -1.0]
+    np.testing.assert_allclose(_lateral_ends(fc, hist, back)[~right], -side[~right], atol=1e-9)
+    # A request with its own contexts cannot be mirrored: it gets the plain generator's draws.
+    ctx = [np.zeros((len(h), fc.data_cfg.context_dim)) for h in hist]
+    with_ctx = dataclasses.replace(req, contexts=ctx)
+    fc.inference = dataclasses.replace(fc.inference, set_mirror=False)
+    off = fc.forecast([with_ctx])[0].tokens
+    fc.inference = dataclasses.replace(fc.inference, set_mirror=True)
+    np.testing.assert_array_equal(fc.forecast([with_ctx])[0].tokens, off)
+
+
+def test_set_inference_switches_the_mirror_on_and_refuses_a_non_boolean(attached, tmp_path, capsys):
+    out = tmp_path / "mirror"
+    assert main(["set-inference", "--checkpoint", str(attached), "--out", str(out), "--set-mirror", "true"]) == 0
+    assert read_manifest(out)["configs"]["inference"]["set_mirror"] is True
+    assert Forecaster.load(out).inference.set_mirror is True and Forecaster.load(attached).inference.set_mirror is False
+    with pytest.raises(SystemExit):
+        main(["set-inference", "--checkpoint", str(attached), "--out", str(tmp_path / "x"), "--set-mirror", "half"])
+    assert "expected true or false" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+@pytest.fixture(scope="module")
+def second_set_checkpoint(tiny_reach_checkpoint, tmp_path_factory) -> Path:
+    """A second set generator of the same recipe and codec, from another training seed."""
+    torch.set_num_threads(1)
+    return run_baseline_training(BaselineJob(
+        kind="set-generator", out=tmp_path_factory.mktemp("setgen") / "set1", codec_from=tiny_reach_checkpoint,
+        progress=False, synthetic_recordings=8, train=dataclasses.replace(TRAIN, seed=1),
+        set_generator=SetGeneratorConfig(d_model=32, hidden=64, draws=8)))
+
+
+def test_an_ensemble_draws_each_future_from_one_of_its_members(tiny_reach_checkpoint, set_checkpoint,
+                                                               second_set_checkpoint, tmp_path):
+    bundles = {}
+    for name, sources in (("a", [set_checkpoint]), ("b", [second_set_checkpoint]),
+                          ("ab", [set_checkpoint, second_set_checkpoint])):
+        bundles[name] = tmp_path / name
+        assert main(["attach-set-generator", "--checkpoint", str(tiny_reach_checkpoint), "--out", str(bundles[name]),
+                     "--from", *map(str, sources), "--generator", "set"]) == 0
+    m = read_manifest(bundles["ab"])
+    assert m["configs"]["set_generator_members"] == 2 and "set_generator_members" not in read_manifest(bundles["a"])[
+        "configs"]
+    assert [r["trained_from"]["checkpoint_sha256"] for r in m["metrics"]["set_generator"]["members"]] == [
+        read_manifest(s)["bundle_sha256"] for s in (set_checkpoint, second_set_checkpoint)]
+    assert len(Forecaster.load(bundles["ab"]).set_generators) == 2
+    req = SceneRequest(_histories(3, 12), 20, 3, 0.0, 6)
+    tokens = {name: Forecaster.load(path).forecast([req])[0].tokens for name, path in bundles.items()}
+    # Every draw of the ensemble is the draw one member alone makes from the same noise, and both members draw.
+    from_a = (tokens["ab"] == tokens["a"]).all(-1)
+    from_b = (tokens["ab"] == tokens["b"]).all(-1)
+    assert (from_a | from_b).all() and from_a.any() and from_b.any()
+    assert not (tokens["a"] == tokens["b"]).all(-1).any()  # the members differ, so the test tells them apart
+
+
+def test_an_ensemble_of_unlike_generators_or_a_bad_member_count_is_refused(tiny_reach_checkpoint, set_checkpoint,
+                                                                         tmp_path, capsys):
+    other = run_baseline_training(BaselineJob(
+        kind="set-generator", out=tmp_path / "wide", codec_from=tiny_reach_checkpoint, progress=False,
+        synthetic_recordings=2, train=dataclasses.replace(TRAIN, epochs=1, max_batches_per_epoch=1),
+        set_generator=SetGeneratorConfig(d_model=32, hidden=48, draws=8)))
+    assert main(["attach-set-generator", "--checkpoint", str(tiny_reach_checkpoint), "--out", str(tmp_path / "x"),
+                 "--from", str(set_checkpoint), str(other)]) == 2
+    assert "share one config" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    one = tmp_path / "one"
+    assert main(["attach-set-generator", "--checkpoint", str(tiny_reach_checkpoint), "--out", str(one),
+                 "--from", str(set_checkpoint)]) == 0
+    m = read_manifest(one)
+    rewrite_bundle(one, dict(m, configs=dict(m["configs"], set_generator_members=0)), tmp_path / "odd")
+    with pytest.raises(CheckpointError, match="set_generator_members must be an integer >= 1"):
+        Forecaster.load(tmp_path / "odd")
+    rewrite_bundle(one, dict(m, configs=dict(m["configs"], set_generator_members=2)), tmp_path / "short")
+    with pytest.raises(CheckpointError, match="set generator 1"):  # the file holds one member's tensors
+        Forecaster.load(tmp_path / "short")
 
 
 def test_a_guided_request_gets_the_guided_policy(forecaster, attached, tiny_reach_checkpoint, capsys):
