@@ -98,14 +98,17 @@ class SetGenerator(nn.Module):
 
     def generate(self, feats: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Agent-frame futures ``(B, K, max_steps, 2)``: feats (B, obs, F), z (B, K, noise_dim)."""
-        cond = self.encode_history(feats)
+        return self.futures(self.encode_history(feats), feats[:, -1, 2:4], z)
+
+    def futures(self, cond: torch.Tensor, velocity: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """Agent-frame futures ``(B, K, max_steps, 2)`` from history encodings cond (B, d_model), last observed
+        velocities (B, 2) (agent frame: feature columns 2:4 of the last step) and z (B, K, noise_dim)."""
         b, k = z.shape[:2]
         x = torch.cat([cond[:, None].expand(b, k, cond.shape[1]), z], -1)
         residual = self.decoder(x).reshape(b, k, self.cfg.max_steps, 2)
-        # The last observed velocity (feature columns 2:4, agent frame) carried forward: the draws start from
-        # constant velocity and the network learns only how a walker departs from it.
-        velocity = feats[:, -1, 2:4]
-        steps = torch.arange(1, self.cfg.max_steps + 1, dtype=feats.dtype)
+        # The last observed velocity carried forward: the draws start from constant velocity and the network
+        # learns only how a walker departs from it.
+        steps = torch.arange(1, self.cfg.max_steps + 1, dtype=velocity.dtype)
         constant = velocity[:, None, None, :] * steps[None, None, :, None]
         if not self.cfg.speed_scaled:
             return constant + RESIDUAL_SCALE * residual.cumsum(2)
@@ -147,17 +150,21 @@ def set_noise(gen: torch.Generator, agents: int, draws: int, noise_dim: int, sca
 
 def draw_world(model: SetGenerator, feats: torch.Tensor, z: torch.Tensor, histories: list[np.ndarray],
                steps: int, min_step: float) -> np.ndarray:
-    """World-frame draws ``(A, K, steps, 2)``: K for each of A agents, feats (A, obs, F), z (A, K, noise_dim).
-
-    histories (A of (T_i, 2)) give each agent's frame; histories of one length are turned together.
-    """
+    """World-frame draws ``(A, K, steps, 2)``: K for each of A agents, feats (A, obs, F), z (A, K, noise_dim);
+    histories (A of (T_i, 2)) give each agent's frame."""
     with torch.no_grad():
         local = model.generate(feats, z)[:, :, :steps].double().numpy()  # (A, K, steps, 2)
-    world = np.empty_like(local)
+    origin, heading = agent_frames(histories, min_step)
+    return from_frame(local, origin[:, None], heading[:, None])
+
+
+def agent_frames(histories: list[np.ndarray], min_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each agent's frame (``model.frames.agent_frame``): origins (A, 2) and headings (A,) of histories
+    (A of (T_i, 2)); histories of one length are turned together."""
+    origin, heading = np.empty((len(histories), 2)), np.empty(len(histories))
     for idx in indices_by_length(histories):
-        origin, heading = agent_frame(np.stack([histories[i] for i in idx]), min_step)
-        world[idx] = from_frame(local[idx], origin[:, None], heading[:, None])
-    return world
+        origin[idx], heading[idx] = agent_frame(np.stack([histories[i] for i in idx]), min_step)
+    return origin, heading
 
 
 MIRROR = np.array([1.0, -1.0])  # the mirror y -> -y; any axis would do, the agent frame removes rotations
@@ -192,18 +199,28 @@ def draw_world_plan(members: tuple[SetGenerator, ...], features, plan: DrawPlan,
     histories times MIRROR, featurised the same way, and its draws are mirrored back. Each draw is one
     member's, in one world, from its own z: the draws stay independent given the history, and with several
     members or the mirror they come from the mixture (the ensemble, or the generator made mirror-symmetric).
+    Each member decodes only the draws it makes, so the mixture costs about one generator's pass.
     """
+    if len(members) == 1 and not plan.mirrored.any():
+        return draw_world(members[0], features(histories), plan.z, histories, steps, min_step)
+    worlds = [histories] + ([[h * MIRROR for h in histories]] if plan.mirrored.any() else [])
+    feats = torch.cat([features(w) for w in worlds])  # (A * worlds, obs, F): agent a's mirror is row A + a
+    frames = [agent_frames(w, min_step) for w in worlds]
+    origin, heading = np.concatenate([f[0] for f in frames]), np.concatenate([f[1] for f in frames])
     out = np.empty((*plan.z.shape[:2], steps, 2))
-    for mirrored in (False, True):
-        if not (plan.mirrored == mirrored).any():
+    for j, model in enumerate(members):
+        agent, draw = np.nonzero(plan.member == j)
+        if not len(agent):
             continue
-        hists = [h * MIRROR for h in histories] if mirrored else histories
-        feats = features(hists)
-        for j, model in enumerate(members):
-            use = (plan.member == j) & (plan.mirrored == mirrored)
-            if use.any():
-                world = draw_world(model, feats, plan.z, hists, steps, min_step)
-                out[use] = (world * MIRROR if mirrored else world)[use]
+        row = agent + len(histories) * plan.mirrored[agent, draw]  # the draw's agent in its world
+        rows = torch.as_tensor(row)
+        with torch.no_grad():  # one history encoding per agent and world, gathered per draw
+            cond = model.encode_history(feats)[rows]
+            z = plan.z[torch.as_tensor(agent), torch.as_tensor(draw)][:, None]  # (n, 1, noise_dim)
+            local = model.futures(cond, feats[rows, -1, 2:4], z)[:, 0, :steps].double().numpy()
+        world = from_frame(local[:, None], origin[row, None], heading[row, None])[:, 0]
+        flip = plan.mirrored[agent, draw][:, None, None]
+        out[agent, draw] = np.where(flip, world * MIRROR, world)
     return out
 
 
