@@ -47,6 +47,10 @@ class SceneRequest:
         """Samples actually drawn per agent (M >= num_samples)."""
         return max(self.draw, self.num_samples)
 
+    def generator(self) -> torch.Generator:
+        """A fresh generator for this request's noise, seeded by its seed (torch takes seeds below 2**63)."""
+        return torch.Generator().manual_seed(int(self.seed) % (2 ** 63))
+
 
 @dataclass(frozen=True)
 class SceneForecast:
@@ -101,7 +105,7 @@ def set_generator_tokens(members: tuple[SetGenerator, ...], features, req: Scene
     ``features`` maps a request to its agents' history features (A, obs, F) (the caller's own, so that a
     mirrored world is featurised as the request is); ``feasibility`` as ``kept_draws``.
     Our Forecaster and the set-generator checkpoints (``model.baselines``) both answer through this."""
-    gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
+    gen = req.generator()
     # A caller's own contexts cannot be mirrored: such a request is drawn in its own world only.
     mirror = inference.set_mirror and req.contexts is None
     plan = DrawPlan.draw(gen, len(req.histories), req.drawn, members[0].cfg.noise_dim, inference.set_noise_scale,
@@ -331,7 +335,7 @@ class Forecaster(CodecCalls):
             f = self._features(req)
             feats.append(f)
             rows = len(req.histories) * req.drawn
-            gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
+            gen = req.generator()
             noises.append(SampleNoise.draw(gen, rows, tau, pc.n_bits, pc.diffusion_steps,
                                            final=self.inference.final_tokens == "sample"))
             scales.append(torch.full((rows,), float(req.guidance_scale)))

@@ -85,7 +85,7 @@ class BaselineForecaster:
 
     def _forecast_one(self, req: SceneRequest) -> SceneForecast:
         hists = [h for h in req.histories for _ in range(req.drawn)]  # agent-major rows
-        gen = torch.Generator().manual_seed(int(req.seed) % (2 ** 63))
+        gen = req.generator()
         traj, tokens = self._sample(req, self.features(req).repeat_interleave(req.drawn, 0), hists, gen)
         return scene_forecast(traj, tokens, self.feasibility(hists, traj), req,
                               selection_method(self.inference.selection))
