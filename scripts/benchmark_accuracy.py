@@ -112,13 +112,19 @@ def _set_generator(suffix: str = "", options: str = "", codec: str = "folds_new"
         "{codec}", codec)
 
 
-# The ensemble of the shipped recipe's two training seeds (folds_setgen_ss and folds_setgen_ss_s1), both
-# attached to one copy of the fold (attach-set-generator --from A B): each draw is made by one of them.
-_SET_ENSEMBLE = (_SET_TRAIN.replace("{suffix}", "_ss").replace("{options}", "") + " && "
-                 + _SET_TRAIN.replace("{suffix}", "_ss_s1").replace("{options}", " --seed 1") + " && "
-                 + _SET_ATTACH.replace("{suffix}", "_ss").replace(
-                     "/{scene} --generator", "/{scene} {root}/folds_setgen_ss_s1/{scene} --generator")
-                 ).replace("{codec}", "folds_new")
+def _set_ensemble(seeds: tuple[int, ...]) -> str:
+    """Training command of an ensemble row: the shipped recipe's set generator from each training seed
+    (folds_setgen_ss for seed 0, folds_setgen_ss_s<seed> for the others), all attached to one copy of the fold
+    (attach-set-generator --from A B ...): each draw is made by one of them."""
+    suffixes = ["_ss" if seed == 0 else f"_ss_s{seed}" for seed in seeds]
+    train = [_SET_TRAIN.replace("{suffix}", suffix).replace("{options}", f" --seed {seed}" if seed else "")
+             for suffix, seed in zip(suffixes, seeds)]
+    sources = " ".join(f"{{root}}/folds_setgen{suffix}/{{scene}}" for suffix in suffixes)
+    attach = _SET_ATTACH.replace("{root}/folds_setgen{suffix}/{scene}", sources)
+    return " && ".join([*train, attach]).replace("{codec}", "folds_new")
+
+
+_SET_ENSEMBLE = _set_ensemble((0, 1))
 
 
 @dataclass(frozen=True)
@@ -248,6 +254,12 @@ ROWS = (
     Row("set_ens_rep_mirror", f"best-of-K set generator, ensemble of training seeds 0 and 1, mirror-symmetric, 20 "
         f"representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ens",
         0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SHIPPED_SELECTION, set_mirror=True),
+    Row("set_ens3_mirror", "best-of-K set generator (20 draws), ensemble of training seeds 0, 1 and 2, "
+        "mirror-symmetric", "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), set_mirror=True),
+    Row("set_ens3_rep_mirror", f"best-of-K set generator, ensemble of training seeds 0, 1 and 2, mirror-symmetric, "
+        f"20 representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)",
+        "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), draw=REP_DRAW, selection=SHIPPED_SELECTION,
+        set_mirror=True),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),
     Row("new_ddpm", "new recipe (full), DDPM-10", "folds_new", 1.0, _NEW),
