@@ -254,20 +254,20 @@ def add_reach(path: str | Path, reach_cfg: ReachConfig, cache: dict[str, Any], c
     return rewrite_bundle(path, body, files={REACH_FILE: tensors})
 
 
-def attach_set_generator(path: str | Path, members: list[SetGenerator], codec_state: dict[str, torch.Tensor],
+def attach_set_generator(path: str | Path, members: list[SetGenerator], codec_states: list[dict[str, torch.Tensor]],
                          metrics: list[dict[str, Any]], changes: dict[str, Any] | None = None,
                          step: BuildStep | None = None, out: str | Path | None = None) -> Path:
     """Rewrite bundle ``path`` (to ``out``, default in place) with the set generators ``members``
     (``set_generator.safetensors``), replacing any it had. Several are members of one ensemble: each draw is
     made by one of them (``model.set_generator.DrawPlan``), so they must share one config (seeds may differ).
 
-    ``codec_state`` is the codec they were trained over: it must be this bundle's, tensor for tensor, since the
-    draws are served as this codec's tokens. ``metrics`` (one per member) go into ``metrics.set_generator``
-    (the first's, with all of them under ``members`` when there are several); ``changes`` updates the
-    inference config at the same time (for example ``generator="set"``).
+    ``codec_states`` (one per member) are the codecs they were trained over: each must be this bundle's, tensor
+    for tensor, since the draws are served as this codec's tokens. ``metrics`` (one per member) go into
+    ``metrics.set_generator`` (the first's, with all of them under ``members`` when there are several);
+    ``changes`` updates the inference config at the same time (for example ``generator="set"``).
     """
-    if not members or len(metrics) != len(members):
-        raise ValueError("attach at least one set generator, with one metrics record each")
+    if not members or len(metrics) != len(members) or len(codec_states) != len(members):
+        raise ValueError("attach at least one set generator, with one codec state and one metrics record each")
     cfg = members[0].cfg
     if any(m.cfg != cfg for m in members):
         raise ValueError("the set generators of one ensemble must share one config (only their seeds may differ)")
@@ -279,8 +279,9 @@ def attach_set_generator(path: str | Path, members: list[SetGenerator], codec_st
         raise ValueError(f"the set generator draws {cfg.max_steps} steps, fewer than the policy's "
                          f"{loaded.policy.cfg.max_tokens} tokens of {loaded.codec.cfg.chunk_steps} steps")
     own = loaded.codec.state_dict()
-    if own.keys() != codec_state.keys() or any(not torch.equal(own[k], codec_state[k]) for k in own):
-        raise ValueError(f"the set generator was trained over another codec than the one of bundle {path}")
+    for i, codec_state in enumerate(codec_states):
+        if own.keys() != codec_state.keys() or any(not torch.equal(own[k], codec_state[k]) for k in own):
+            raise ValueError(f"set generator {i} was trained over another codec than the one of bundle {path}")
     manifest = loaded.manifest
     configs = {k: v for k, v in manifest["configs"].items() if k != MEMBERS_KEY}
     configs["set_generator"] = to_dict(cfg)

@@ -58,8 +58,6 @@ def run_set_inference(args: argparse.Namespace) -> int:
 
 
 def run_attach_set_generator(args: argparse.Namespace) -> int:
-    import torch
-
     from model.baselines.forecasters import SetGeneratorForecaster
     from model.bundle import attach_set_generator
 
@@ -69,14 +67,10 @@ def run_attach_set_generator(args: argparse.Namespace) -> int:
                                  "train_config": src.manifest.get("train_config", {}),
                                  "provenance": src.manifest.get("provenance", {}),
                                  "build": src.manifest.get("build", [])}} for src in sources]
-    codec = sources[0].codec.state_dict()
-    for name, src in zip(args.sources[1:], sources[1:]):
-        other = src.codec.state_dict()
-        if other.keys() != codec.keys() or any(not torch.equal(codec[k], other[k]) for k in codec):
-            raise ValueError(f"{name} was trained over another codec than {args.sources[0]}")
     changes = inference_changes(args)
     own = args.out or args.checkpoint
-    path = attach_set_generator(args.checkpoint, [src.model for src in sources], codec, metrics, changes,
+    path = attach_set_generator(args.checkpoint, [src.model for src in sources],
+                                [src.codec.state_dict() for src in sources], metrics, changes,
                                 build_step(args, own), args.out)
     what = "set generator of " if len(sources) == 1 else f"{len(sources)} set generators (an ensemble) of "
     settings = f"; inference settings {changes}" if changes else ""
