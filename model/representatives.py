@@ -25,6 +25,11 @@ Methods (every one deterministic: the same drawn samples, so the same seed, give
   scored. A greedy build on that sum (a facility-location objective, so the greedy build is within
   1 - 1/e of its best); no k-medoids rounds, which would optimise one distance only. greedy-ade's K cover
   the whole paths and leave the endpoints' spread to chance; this one covers both.
+- "swap-ade-fde": greedy-ade-fde's K, then swap passes on the same objective: each chosen sample in turn is
+  replaced by the sample that lowers the objective most, if any does (a pass changes each at most once;
+  at most SWAP_PASSES passes, fewer once a pass changes nothing). The greedy build fixes its first picks
+  before it knows the rest; the swaps undo the worst of those early choices. It chooses the same or a
+  lower objective than greedy-ade-fde, at about twice its cost (scripts/results/set_generator/swap_val/).
 
 Each has a "-feasible" variant that chooses among the samples the reachable sets call feasible: a sample
 the guidance could not bring into its reachable set is a poor one to return, and the plain methods'
@@ -38,13 +43,15 @@ import torch
 
 SELECTION = "k-medoids"  # the method's name in GET /v1/model
 # how K are chosen from a set of samples
-METHODS = ("k-medoids", "k-means", "k-means-endpoint", "greedy-ade", "greedy-ade-fde")
+METHODS = ("k-medoids", "k-means", "k-means-endpoint", "greedy-ade", "greedy-ade-fde", "swap-ade-fde")
 FEASIBLE_SUFFIX = "-feasible"  # the same method on the samples the reachable sets call feasible
 SELECTIONS = METHODS + tuple(m + FEASIBLE_SUFFIX for m in METHODS)
 FEASIBLE = 0.5  # a sample counts as feasible at or above this reachability feasibility
 MAX_ITERATIONS = 10  # k-medoids rounds at most; they settle in 2-4 on forecasts
 LLOYD_ROUNDS = 20  # k-means rounds at most
+SWAP_PASSES = 2  # swap-ade-fde's passes at most (each costs about what the greedy build does)
 KMEANS_SEED = 0  # the k-means++ generator's seed: a fixed one keeps the selection a function of the samples
+ADE_FDE = ("greedy-ade-fde", "swap-ade-fde")  # the methods whose objective takes both minima
 
 
 def selection_method(selection: str) -> str:
@@ -57,10 +64,11 @@ def selection_method(selection: str) -> str:
 
 
 def _steps(traj: np.ndarray, method: str) -> torch.Tensor:
-    """What a method measures distance on, as (S, M, D) float64: greedy-ade(-fde) the T positions (T, M, 2)
+    """What a method measures distance on, as (S, M, D) float64: greedy-ade, greedy-ade-fde and swap-ade-fde the
+    T positions (T, M, 2)
     (greedy-ade's distance is the mean over them), k-means-endpoint the final one (1, M, 2), the rest the
     whole flattened trajectory (1, M, 2T)."""
-    if method in ("greedy-ade", "greedy-ade-fde"):
+    if method in ("greedy-ade", *ADE_FDE):
         x = traj.transpose(1, 0, 2)
     elif method == "k-means-endpoint":
         x = traj[None, :, -1]
@@ -81,11 +89,11 @@ def distances(traj: np.ndarray, method: str, to: np.ndarray | None = None) -> np
 
 def _step_distances(traj: np.ndarray, method: str,
                     to: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """The mean over a method's steps of the distances (M, N), and for greedy-ade-fde also the final step's."""
+    """The mean over a method's steps of the distances (M, N), and for the ADE_FDE methods also the final step's."""
     x = _steps(traj, method)
     y = x if to is None else x[:, torch.from_numpy(np.asarray(to))]
     per_step = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
-    return per_step.mean(0).numpy(), per_step[-1].numpy() if method == "greedy-ade-fde" else None
+    return per_step.mean(0).numpy(), per_step[-1].numpy() if method in ADE_FDE else None
 
 
 def _greedy_build(dists: tuple[np.ndarray, ...], k: int) -> np.ndarray:
@@ -104,6 +112,33 @@ def _greedy_build(dists: tuple[np.ndarray, ...], k: int) -> np.ndarray:
         chosen.append(nxt)
         nearest = [np.minimum(n, d[nxt]) for n, d in zip(nearest, dists)]
     return np.asarray(chosen)
+
+
+def _swap_passes(dists: tuple[np.ndarray, ...], chosen: np.ndarray) -> np.ndarray:
+    """The chosen indices (K,) after swap passes on the summed nearest-chosen distance of ``dists``.
+
+    Each chosen sample in turn is replaced by the unchosen one that lowers the objective most, if any lowers
+    it (by more than rounding): the objective with slot s swapped for candidate c is, per distance, the sum
+    over samples of min(nearest of the others, d[:, c]), so one (M, M) minimum scores every candidate.
+    In float32, which halves the cost of those minima; the tolerance is float32's.
+    """
+    dists = tuple(d.astype(np.float32) for d in dists)
+    chosen = chosen.copy()
+    for _ in range(SWAP_PASSES):
+        changed = False
+        for s in range(len(chosen)):
+            others = np.delete(chosen, s)
+            # (M,) per distance: what each sample is nearest to without slot s (inf when K = 1)
+            rest = [d[:, others].min(1) if len(others) else np.full(len(d), np.inf) for d in dists]
+            cost = sum(np.minimum(r[:, None], d).sum(0) for r, d in zip(rest, dists))  # (M,) per candidate
+            cost[others] = np.inf
+            best = int(np.argmin(cost))
+            if cost[best] < cost[chosen[s]] * (1.0 - 1e-5):
+                chosen[s] = best
+                changed = True
+        if not changed:
+            break
+    return chosen
 
 
 def _farthest_points(dist: np.ndarray, k: int) -> np.ndarray:
@@ -177,9 +212,11 @@ def _chosen(traj: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarr
     if method == "greedy-ade":
         dist = distances(traj, method)
         return _k_medoids(dist, _greedy_build((dist,), k))
-    if method == "greedy-ade-fde":
+    if method in ADE_FDE:
         ade, fde = _step_distances(traj, method)
         chosen = _greedy_build((ade, fde), k)
+        if method == "swap-ade-fde":
+            chosen = _swap_passes((ade, fde), chosen)
         return chosen, (ade + fde)[:, chosen].argmin(1)
     return _k_means(_steps(traj, method)[0].numpy(), k)
 

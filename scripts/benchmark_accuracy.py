@@ -62,6 +62,7 @@ _LONG = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.
 _NEW_SCALE = f"{_NEW} --augment-scale {{scale}}"
 REP_DRAW = 200  # M of the representatives' rows: 20 representatives of 200 drawn samples
 SHIPPED_SELECTION = "greedy-ade-feasible"  # the shipped bundle's selection (the folds' bundles say "none")
+SWAP_SELECTION = "swap-ade-fde-feasible"  # greedy-ade-fde's K improved by swaps (model.representatives)
 
 
 def _retrained_policy(source: str, options: str) -> str:
@@ -254,11 +255,18 @@ ROWS = (
     Row("set_ens_rep_mirror", f"best-of-K set generator, ensemble of training seeds 0 and 1, mirror-symmetric, 20 "
         f"representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ens",
         0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SHIPPED_SELECTION, set_mirror=True),
+    Row("set_ens_rep_mirror_swap", f"best-of-K set generator, ensemble of training seeds 0 and 1, mirror-symmetric, "
+        f"20 representatives of {REP_DRAW} draws, {SWAP_SELECTION} (selection from M samples)", "folds_new_set_ens",
+        0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SWAP_SELECTION, set_mirror=True),
     Row("set_ens3_mirror", "best-of-K set generator (20 draws), ensemble of training seeds 0, 1 and 2, "
         "mirror-symmetric", "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), set_mirror=True),
     Row("set_ens3_rep_mirror", f"best-of-K set generator, ensemble of training seeds 0, 1 and 2, mirror-symmetric, "
         f"20 representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)",
         "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), draw=REP_DRAW, selection=SHIPPED_SELECTION,
+        set_mirror=True),
+    Row("set_ens3_rep_mirror_swap", f"best-of-K set generator, ensemble of training seeds 0, 1 and 2, "
+        f"mirror-symmetric, 20 representatives of {REP_DRAW} draws, {SWAP_SELECTION} (selection from M samples)",
+        "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), draw=REP_DRAW, selection=SWAP_SELECTION,
         set_mirror=True),
     Row("new_sample", "new recipe (full), DDIM-5, last step samples its codes", "folds_new", 1.0, _NEW,
         ddim_steps=5, final_tokens="sample"),

@@ -89,6 +89,23 @@ def test_greedy_ade_fde_lowers_the_sum_of_both_objectives_below_greedy_ade():
     assert both[0] < first[0] and both[1] < first[1]
 
 
+def test_swap_ade_fde_never_raises_the_objective_of_greedy_ade_fde_and_lowers_it_on_fans():
+    lowered = 0
+    for seed in range(6):
+        rng = np.random.default_rng(10 + seed)
+        # fans of walks in heading and speed that bend at random: the greedy build's early picks sit badly
+        heading = rng.normal(0, 0.5, (120, 1)) + rng.normal(0, 0.05, (120, 1)) * np.arange(1, 13)[None]
+        speed = rng.uniform(0.2, 0.6, (120, 1, 1))
+        traj = np.cumsum(speed * np.stack([np.cos(heading), np.sin(heading)], -1), axis=1)  # (120, 12, 2)
+        greedy = sum(_expected_min_ade_fde(traj, representatives(traj, 10, "greedy-ade-fde")[0]))
+        idx, w = representatives(traj, 10, "swap-ade-fde")
+        swapped = sum(_expected_min_ade_fde(traj, idx))
+        assert len(set(idx.tolist())) == 10 and np.isclose(w.sum(), 1.0)
+        assert swapped <= greedy + 1e-9
+        lowered += swapped < greedy - 1e-6
+    assert lowered >= 3  # the swaps do work on most of these pools
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_feasible_variant_returns_only_feasible_samples_and_weighs_all(method):
     traj = _two_modes(30, 10)
