@@ -85,6 +85,7 @@ VARIANTS: dict[str, tuple[str, Callable[[Recording], Recording]]] = {
                            lambda r: map_tracks(r, rotate_and_move(np.pi / 2, (5000.0, -5000.0)))),
     "half rate": ("every other frame (0.8 s read as 0.4 s: twice the speed)", half_rate),
 }
+K = 20  # samples returned per agent (best of K)
 NOISE_SIGMA = 0.05  # m; a good tracker's jitter (histories only; the truth stays clean)
 
 
@@ -154,12 +155,16 @@ def main() -> int:
     parser.add_argument("--max-instants", type=int, default=150, help="evenly spaced instants per data set")
     parser.add_argument("--future-steps", type=int, default=12)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--draw", type=int, default=0,
+                        help="samples drawn per agent, of which the bundle's selection returns 20 (0: 20 i.i.d.)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--out-dir", default=str(RESULTS))
     args = parser.parse_args()
+    if args.draw and args.draw < K:
+        parser.error(f"--draw is 0 or >= {K}")
     Path(args.out_dir).mkdir(parents=True, exist_ok=True)  # before the work: a new folder must not lose the run
     torch.set_num_threads(args.threads)
-    spec = EvalSpec(future_steps=args.future_steps, max_instants=args.max_instants)
+    spec = EvalSpec(future_steps=args.future_steps, num_samples=K, max_instants=args.max_instants, draw=args.draw)
     started, result = time.time(), {"command": shlex.join(["python", *sys.argv])}
     print(f"shipped {args.checkpoint} on the val parts of every recording", flush=True)
     shipped = load_forecaster(args.checkpoint)
@@ -179,11 +184,12 @@ def main() -> int:
                   date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), seconds=round(time.time() - started))
     out = Path(args.out_dir)
     (out / "unseen.json").write_text(json.dumps(result, indent=1))
+    drawn = f" representatives of {args.draw} draws (the bundle's selection)" if args.draw else ""
     lines = ["# The model on real data it has never seen, changed as deployments change it (generated)", "",
              f"`{result['command']}`  ", f"Commit {commit}, {result['machine']}, {result['date']}, "
-             f"{result['seconds']} s. 8→{args.future_steps}, best of 20, the service path (one request per instant, "
-             f"context computed by the Forecaster), at most {args.max_instants} evenly spaced instants per data set, "
-             f"mean over base seeds {args.seeds}. Variants: "
+             f"{result['seconds']} s. 8→{args.future_steps}, best of {K}{drawn}, the service path "
+             f"(one request per instant, context computed by the Forecaster), at most {args.max_instants} evenly "
+             f"spaced instants per data set, mean over base seeds {args.seeds}. Variants: "
              + "; ".join(f"**{n}**: {d}" for n, (d, _) in VARIANTS.items())
              + f"; **tracker jitter**: N(0, {NOISE_SIGMA} m) on every history point (the truth stays clean); "
              "**each agent alone**: one request per scored agent, so no neighbour context.", ""]
