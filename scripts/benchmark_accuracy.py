@@ -248,7 +248,7 @@ ROWS = (
     Row("set_ens", "best-of-K set generator (20 draws), ensemble of training seeds 0 and 1", "folds_new_set_ens", 0.0,
         _SET_ENSEMBLE),
     Row("set_ens_mirror", "best-of-K set generator (20 draws), ensemble of training seeds 0 and 1, mirror-symmetric",
-        "folds_new_set_ens", 0.0, _SET_ENSEMBLE, set_mirror=True),
+        "folds_new_set_ens", 0.0, _SET_ENSEMBLE, set_mirror=True, curve=True),
     Row("set_ens_rep", f"best-of-K set generator, ensemble of training seeds 0 and 1, 20 representatives of "
         f"{REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ens", 0.0, _SET_ENSEMBLE,
         draw=REP_DRAW, selection=SHIPPED_SELECTION),
@@ -257,7 +257,7 @@ ROWS = (
         0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SHIPPED_SELECTION, set_mirror=True),
     Row("set_ens_rep_mirror_swap", f"best-of-K set generator, ensemble of training seeds 0 and 1, mirror-symmetric, "
         f"20 representatives of {REP_DRAW} draws, {SWAP_SELECTION} (selection from M samples)", "folds_new_set_ens",
-        0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SWAP_SELECTION, set_mirror=True),
+        0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SWAP_SELECTION, set_mirror=True, curve=True),
     Row("set_ens3_mirror", "best-of-K set generator (20 draws), ensemble of training seeds 0, 1 and 2, "
         "mirror-symmetric", "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), set_mirror=True),
     Row("set_ens3_rep_mirror", f"best-of-K set generator, ensemble of training seeds 0, 1 and 2, mirror-symmetric, "
@@ -283,7 +283,8 @@ ROWS = (
 )
 BY_KEY = {r.key: r for r in ROWS}
 BASELINE_KEYS = ("cv", "cvs")  # computed inside every model row's cells
-EXAMPLE_ROWS = ("new_ddim", "long_ddim", "ours_ddim", "ours")  # whose samples the example figure shows, first selected
+# whose samples the example figure shows: the first of these selected (the shipped configuration first)
+EXAMPLE_ROWS = ("set_ens_rep_mirror_swap", "new_ddim", "long_ddim", "ours_ddim", "ours")
 
 
 def load_model(path: Path):

@@ -8,6 +8,7 @@ import datetime
 import os
 import platform
 import shlex
+import textwrap
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -215,12 +216,12 @@ def _horizon_figure(report: Report, out: Path, figures: dict[str, str]) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, curve in curves.items():
         h = np.arange(4, 4 + len(curve))
-        ax.plot(h * dt, curve, marker="o", markersize=3, label=label)
+        ax.plot(h * dt, curve, marker="o", markersize=3, label=textwrap.fill(label, 60))  # long labels wrap
     ax.set_xlabel("horizon (s)")
     ax.set_ylabel("minADE@20 (m)")
     ax.set_title(f"ETH/UCY leave-one-scene-out, mean over {', '.join(report.args.scenes)}", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7, loc="upper left")  # the curves rise to the right: the upper left stays clear
     fig.tight_layout()
     fig.savefig(out / "accuracy_horizon.png", dpi=120)
     plt.close(fig)
@@ -269,8 +270,11 @@ def _examples_figure(report: Report, out: Path, example_model, figures: dict[str
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     axes.flat[0].legend(fontsize=7, loc="best")
-    fig.suptitle(f"{row.label}, 8→{steps}, guidance scale {row.scale:g}, base seed {a.seeds[0]}", fontsize=9)
-    fig.tight_layout()
+    title = f"{row.label}, 8→{steps}, guidance scale {row.scale:g}, base seed {a.seeds[0]}"
+    title = textwrap.fill(title, 40 * EXAMPLES_PER_SCENE)  # long row labels: wrapped, not cut
+    fig.suptitle(title, fontsize=9)
+    # tight_layout leaves the suptitle out: keep 0.18 in per title line free above the panels
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.18 * (title.count("\n") + 1) / fig.get_figheight()))
     fig.savefig(out / "accuracy_examples.png", dpi=110)
     plt.close(fig)
     figures.update(examples="accuracy_examples.png", examples_note=(
