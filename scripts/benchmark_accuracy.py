@@ -61,8 +61,10 @@ _LONG = ("PYTHON={py} REACH_FROM=model/weights/default bash scripts/train_folds.
 # The new recipe with its augmented copies also rescaled in speed (TrainConfig.augment_scale), codec and policy.
 _NEW_SCALE = f"{_NEW} --augment-scale {{scale}}"
 REP_DRAW = 200  # M of the representatives' rows: 20 representatives of 200 drawn samples
-SHIPPED_SELECTION = "greedy-ade-feasible"  # the shipped bundle's selection (the folds' bundles say "none")
-SWAP_SELECTION = "swap-ade-fde-feasible"  # greedy-ade-fde's K improved by swaps (model.representatives)
+# The selections of the representatives' rows (the folds' bundles say "none"): the shipped bundle's until
+# 2026-12-21 23:37 UTC, and its selection since (greedy-ade-fde's K improved by swaps; model.representatives).
+GREEDY_SELECTION = "greedy-ade-feasible"
+SWAP_SELECTION = "swap-ade-fde-feasible"
 
 
 def _retrained_policy(source: str, options: str) -> str:
@@ -230,39 +232,39 @@ ROWS = (
     _set_row("_ss_s1", "training seed 1", " --seed 1"),
     _set_row("_h128", "hidden width 128", " --hidden 128"),
     _set_row("_e8", "8 epochs", " --epochs 8"),
-    Row("set_ss_rep", f"best-of-K set generator, 20 representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} "
+    Row("set_ss_rep", f"best-of-K set generator, 20 representatives of {REP_DRAW} draws, {GREEDY_SELECTION} "
         "(selection from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=REP_DRAW,
-        selection=SHIPPED_SELECTION),
+        selection=GREEDY_SELECTION),
     Row("set_f2_rep", f"best-of-K set generator, FDE weight 2 in training, 20 representatives of {REP_DRAW} draws, "
-        f"{SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_f2", 0.0,
-        _set_generator("_f2", " --fde-weight 2"), draw=REP_DRAW, selection=SHIPPED_SELECTION),
-    Row("set_ss_rep500", f"best-of-K set generator, 20 representatives of 500 draws, {SHIPPED_SELECTION} (selection "
-        "from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=500, selection=SHIPPED_SELECTION),
+        f"{GREEDY_SELECTION} (selection from M samples)", "folds_new_set_f2", 0.0,
+        _set_generator("_f2", " --fde-weight 2"), draw=REP_DRAW, selection=GREEDY_SELECTION),
+    Row("set_ss_rep500", f"best-of-K set generator, 20 representatives of 500 draws, {GREEDY_SELECTION} (selection "
+        "from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"), draw=500, selection=GREEDY_SELECTION),
     Row("set_ss_mirror", "best-of-K set generator (20 draws), mirror-symmetric (each draw mirrored with p = 1/2)",
         "folds_new_set_ss", 0.0, _set_generator("_ss"), set_mirror=True),
     Row("set_ss_s1_mirror", "best-of-K set generator (20 draws), training seed 1, mirror-symmetric",
         "folds_new_set_ss_s1", 0.0, _set_generator("_ss_s1", " --seed 1"), set_mirror=True),
     Row("set_ss_rep_mirror", f"best-of-K set generator, mirror-symmetric, 20 representatives of {REP_DRAW} draws, "
-        f"{SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"),
-        draw=REP_DRAW, selection=SHIPPED_SELECTION, set_mirror=True),
+        f"{GREEDY_SELECTION} (selection from M samples)", "folds_new_set_ss", 0.0, _set_generator("_ss"),
+        draw=REP_DRAW, selection=GREEDY_SELECTION, set_mirror=True),
     Row("set_ens", "best-of-K set generator (20 draws), ensemble of training seeds 0 and 1", "folds_new_set_ens", 0.0,
         _SET_ENSEMBLE),
     Row("set_ens_mirror", "best-of-K set generator (20 draws), ensemble of training seeds 0 and 1, mirror-symmetric",
         "folds_new_set_ens", 0.0, _SET_ENSEMBLE, set_mirror=True, curve=True),
     Row("set_ens_rep", f"best-of-K set generator, ensemble of training seeds 0 and 1, 20 representatives of "
-        f"{REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ens", 0.0, _SET_ENSEMBLE,
-        draw=REP_DRAW, selection=SHIPPED_SELECTION),
+        f"{REP_DRAW} draws, {GREEDY_SELECTION} (selection from M samples)", "folds_new_set_ens", 0.0, _SET_ENSEMBLE,
+        draw=REP_DRAW, selection=GREEDY_SELECTION),
     Row("set_ens_rep_mirror", f"best-of-K set generator, ensemble of training seeds 0 and 1, mirror-symmetric, 20 "
-        f"representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)", "folds_new_set_ens",
-        0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SHIPPED_SELECTION, set_mirror=True),
+        f"representatives of {REP_DRAW} draws, {GREEDY_SELECTION} (selection from M samples)", "folds_new_set_ens",
+        0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=GREEDY_SELECTION, set_mirror=True),
     Row("set_ens_rep_mirror_swap", f"best-of-K set generator, ensemble of training seeds 0 and 1, mirror-symmetric, "
         f"20 representatives of {REP_DRAW} draws, {SWAP_SELECTION} (selection from M samples)", "folds_new_set_ens",
         0.0, _SET_ENSEMBLE, draw=REP_DRAW, selection=SWAP_SELECTION, set_mirror=True, curve=True),
     Row("set_ens3_mirror", "best-of-K set generator (20 draws), ensemble of training seeds 0, 1 and 2, "
         "mirror-symmetric", "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), set_mirror=True),
     Row("set_ens3_rep_mirror", f"best-of-K set generator, ensemble of training seeds 0, 1 and 2, mirror-symmetric, "
-        f"20 representatives of {REP_DRAW} draws, {SHIPPED_SELECTION} (selection from M samples)",
-        "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), draw=REP_DRAW, selection=SHIPPED_SELECTION,
+        f"20 representatives of {REP_DRAW} draws, {GREEDY_SELECTION} (selection from M samples)",
+        "folds_new_set_ens3", 0.0, _set_ensemble((0, 1, 2)), draw=REP_DRAW, selection=GREEDY_SELECTION,
         set_mirror=True),
     Row("set_ens3_rep_mirror_swap", f"best-of-K set generator, ensemble of training seeds 0, 1 and 2, "
         f"mirror-symmetric, 20 representatives of {REP_DRAW} draws, {SWAP_SELECTION} (selection from M samples)",
