@@ -98,11 +98,11 @@ class SetGenerator(nn.Module):
 
     def generate(self, feats: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Agent-frame futures ``(B, K, max_steps, 2)``: feats (B, obs, F), z (B, K, noise_dim)."""
-        return self.futures(self.encode_history(feats), feats[:, -1, 2:4], z)
+        return self.futures(self.encode_history(feats), last_velocity(feats), z)
 
     def futures(self, cond: torch.Tensor, velocity: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """Agent-frame futures ``(B, K, max_steps, 2)`` from history encodings cond (B, d_model), last observed
-        velocities (B, 2) (agent frame: feature columns 2:4 of the last step) and z (B, K, noise_dim)."""
+        velocities (B, 2) (``last_velocity``) and z (B, K, noise_dim)."""
         b, k = z.shape[:2]
         x = torch.cat([cond[:, None].expand(b, k, cond.shape[1]), z], -1)
         residual = self.decoder(x).reshape(b, k, self.cfg.max_steps, 2)
@@ -141,6 +141,11 @@ def future_local(windows: Windows, max_steps: int, min_step: float) -> tuple[np.
     local[:, :steps] = to_frame(windows.future[:, :steps], origin, heading)
     mask = np.arange(max_steps)[None] < np.minimum(windows.future_len, steps)[:, None]
     return np.where(mask[..., None], local, 0.0), mask
+
+
+def last_velocity(feats: torch.Tensor) -> torch.Tensor:
+    """The last observed velocities (B, 2), in the agent frame, of history features (B, obs, F) (columns 2:4)."""
+    return feats[:, -1, 2:4]
 
 
 def set_noise(gen: torch.Generator, agents: int, draws: int, noise_dim: int, scale: float) -> torch.Tensor:
@@ -217,7 +222,7 @@ def draw_world_plan(members: tuple[SetGenerator, ...], features, plan: DrawPlan,
         with torch.no_grad():  # one history encoding per agent and world, gathered per draw
             cond = model.encode_history(feats)[rows]
             z = plan.z[torch.as_tensor(agent), torch.as_tensor(draw)][:, None]  # (n, 1, noise_dim)
-            local = model.futures(cond, feats[rows, -1, 2:4], z)[:, 0, :steps].double().numpy()
+            local = model.futures(cond, last_velocity(feats[rows]), z)[:, 0, :steps].double().numpy()
         world = from_frame(local[:, None], origin[row, None], heading[row, None])[:, 0]
         flip = plan.mirrored[agent, draw][:, None, None]
         out[agent, draw] = np.where(flip, world * MIRROR, world)
