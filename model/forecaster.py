@@ -41,6 +41,7 @@ class SceneRequest:
     seed: int
     contexts: list[np.ndarray] | None = None  # per agent (T_i, context_dim), context_source "caller" only
     draw: int = 0  # samples drawn per agent, of which num_samples representatives are kept; 0: num_samples
+    engine: str | None = None  # what draws the samples (ModelInfo.engines); None: resolve_engine's choice
 
     @property
     def drawn(self) -> int:
@@ -284,7 +285,9 @@ class Forecaster(CodecCalls):
         return bundle_info(self.model.manifest, self.data_cfg, self.inference, kind="reachcast",
                            checkpoint_sha256=self.checkpoint_sha256, chunk_steps=self.geo.chunk_steps,
                            max_tokens=pc.max_tokens, reach=self.reach, codebook_size=self.codec.cfg.codebook_size,
-                           denoiser=pc.denoiser, diffusion_steps=pc.diffusion_steps, precision=self.precision)
+                           denoiser=pc.denoiser, diffusion_steps=pc.diffusion_steps, precision=self.precision,
+                           engines=("policy", "set") if self.model.set_generators else ("policy",),
+                           guidable_engines=("policy",))
 
     # -- forecasting ------------------------------------------------------------------------------
     def _features(self, req: SceneRequest) -> torch.Tensor:
@@ -320,13 +323,14 @@ class Forecaster(CodecCalls):
     @property
     def set_generators(self) -> tuple[SetGenerator, ...]:
         """The set generators (members) that draw unguided requests' samples; () when the policy draws them all."""
-        return self.model.set_generators if self.inference.generator == "set" else ()
+        return self.model.set_generators
 
     def _drawn_by_set(self, req: SceneRequest) -> bool:
-        return self.set_generator is not None and req.guidance_scale == 0
+        return self.info.resolve_engine(req.engine, req.guidance_scale) == "set"
 
     def _check(self, req: SceneRequest) -> None:
         check_request(req, self.policy.cfg.max_tokens, self.data_cfg.min_history, self.reach is not None)
+        self.info.resolve_engine(req.engine, req.guidance_scale)
 
     def _forecast_group(self, reqs: list[SceneRequest], tau: int) -> list[SceneForecast]:
         pc = self.policy.cfg

@@ -66,11 +66,34 @@ class ModelInfo:
         '"policy": the diffusion policy draws every sample; "set": the best-of-K set generator draws the samples '
         "of requests with guidance_scale 0 and the guided policy those with guidance_scale > 0; a baseline's: its "
         "kind"))
+    engines: tuple[str, ...] = field(metadata=doc(
+        'what can draw the samples: "policy" (the token diffusion policy, guided when guidance_scale > 0), "set" '
+        "(the best-of-K set generator) where the bundle has one, or a baseline's kind"))
+    default_engine: str = field(metadata=doc("the engine of a request that names none"))
+    guidable_engines: tuple[str, ...] = field(metadata=doc(
+        "the engines that can be guided (guidance_scale > 0); empty on a model without reachable sets"))
 
     @property
     def has_reach(self) -> bool:
         """True when the model has reachable sets: guidance and feasibility exist."""
         return bool(self.reachable_sets)
+
+    def resolve_engine(self, engine: str | None, guidance_scale: float) -> str:
+        """The engine that answers a request naming ``engine`` (None: the default) with ``guidance_scale``.
+
+        A request that names no engine but asks for guidance goes to a guidable engine when the default
+        cannot be guided. ValueError for an engine the model lacks, or guidance the engine cannot give.
+        """
+        if engine is None:
+            if guidance_scale > 0 and self.default_engine not in self.guidable_engines and self.guidable_engines:
+                return self.guidable_engines[0]
+            return self.default_engine
+        if engine not in self.engines:
+            raise ValueError(f"engine must be one of {list(self.engines)}, got {engine!r}")
+        if guidance_scale > 0 and engine not in self.guidable_engines:
+            raise ValueError(f"engine {engine!r} cannot be guided: guidance_scale must be 0 with it, got "
+                             f"{guidance_scale}")
+        return engine
 
     def as_dict(self) -> dict[str, Any]:
         """Plain JSON-ready values (reachable sets as dicts, metrics as a dict)."""
@@ -87,12 +110,17 @@ def reachable_sets(reach: Any) -> tuple[ReachableSet, ...]:
 
 def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: InferenceConfig, *, kind: str,
                 checkpoint_sha256: str, chunk_steps: int, max_tokens: int, reach: Any, codebook_size: int = 0,
-                denoiser: str = "none", diffusion_steps: int = 0, precision: str = "fp32") -> ModelInfo:
+                denoiser: str = "none", diffusion_steps: int = 0, precision: str = "fp32",
+                engines: tuple[str, ...] = (), guidable_engines: tuple[str, ...] = ()) -> ModelInfo:
     """``ModelInfo`` of a loaded bundle: its manifest, data and inference configs, and what the loaded model knows.
 
     ``checkpoint_sha256`` is the bundle's identity hash; without reachable sets the default guidance scale is 0.
-    ``precision``: what the network runs at here (the baselines' networks run in fp32).
+    ``precision``: what the network runs at here (the baselines' networks run in fp32). ``engines``: what can
+    draw (default: the kind alone); ``guidable_engines`` those of them that guide, kept only with reachable sets.
+    The default engine is the inference config's ``generator`` where the model has it, else the first engine.
     """
+    engines = engines or (kind,)
+    default_engine = inference.generator if inference.generator in engines else engines[0]
     return ModelInfo(
         name=manifest.get("name", kind), kind=kind, version=manifest.get("version", "0"),
         checkpoint_sha256=checkpoint_sha256, dt=data_cfg.dt, obs_steps=data_cfg.obs_steps,
@@ -102,4 +130,5 @@ def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: In
         default_guidance_scale=inference.default_guidance_scale if reach is not None else 0.0,
         reachable_sets=reachable_sets(reach), selection=selection_method(inference.selection),
         default_draw=inference.default_draw, precision=precision, metrics=dict(manifest.get("metrics", {})),
-        generator=inference.generator if kind == "reachcast" else kind)
+        generator=inference.generator if kind == "reachcast" else kind, engines=tuple(engines),
+        default_engine=default_engine, guidable_engines=tuple(guidable_engines) if reach is not None else ())

@@ -48,7 +48,8 @@ class BaselineForecaster:
     def info(self) -> ModelInfo:
         return bundle_info(self.manifest, self.data_cfg, self.inference, kind=self.kind,
                            checkpoint_sha256=self.checkpoint_sha256, chunk_steps=self.geo.chunk_steps,
-                           max_tokens=self.max_tokens, reach=self.reach, **self._model_info())
+                           max_tokens=self.max_tokens, reach=self.reach, engines=(self.kind,),
+                           guidable_engines=(self.kind,) if self.can_guide else (), **self._model_info())
 
     def _model_info(self) -> dict[str, Any]:
         """The ``ModelInfo`` fields a subclass knows (codebook_size, denoiser, diffusion_steps)."""
