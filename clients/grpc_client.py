@@ -25,8 +25,8 @@ from google.rpc import error_details_pb2, status_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from clients.client import AgentForecast, ApiError, EncodeOutcome, ForecastResult, Json
-from service.proto import reachcast_pb2 as pb
-from service.proto import reachcast_pb2_grpc as pb_grpc
+from clients.proto import reachcast_pb2 as pb
+from clients.proto import reachcast_pb2_grpc as pb_grpc
 
 T = TypeVar("T", bound=Message)
 STATUS_DETAILS_KEY = "grpc-status-details-bin"

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Regenerate the committed gRPC code in service/proto/ from service/proto/reachcast.proto.
+# Regenerate the committed gRPC code in clients/proto/ from clients/proto/reachcast.proto.
+# It lives under clients/ so that the clients need nothing of the service; the server imports it from there.
 #
 # Reproducible: the code generator is pinned (grpcio-tools, which bundles protoc), and a differing installed
 # version is never used; instead the pinned one is installed into a cached tool venv. The generated files
@@ -11,7 +12,7 @@ cd "$(dirname "$0")/.."
 
 GRPCIO_TOOLS_VERSION=1.85.1  # keep the runtime pins (grpcio, protobuf in pyproject.toml) compatible with it
 PYTHON=${PYTHON:-python3}
-OUT=service/proto
+OUT=clients/proto
 
 tools_python() {
   if "$PYTHON" -c "import importlib.metadata as m, sys; sys.exit(m.version('grpcio-tools') != '$GRPCIO_TOOLS_VERSION')" \
@@ -30,7 +31,7 @@ tools_python() {
 generate() {  # $1: output folder
   local py
   py=$(tools_python)
-  # -I. with the proto under service/proto/ makes the generated imports `from service.proto import ...`.
+  # -I. with the proto under clients/proto/ makes the generated imports `from clients.proto import ...`.
   "$py" -m grpc_tools.protoc -I. --python_out="$1" --pyi_out="$1" --grpc_python_out="$1" \
     "$OUT/reachcast.proto"
   for f in "$1/$OUT"/reachcast_pb2.py "$1/$OUT"/reachcast_pb2.pyi "$1/$OUT"/reachcast_pb2_grpc.py; do

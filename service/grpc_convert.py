@@ -3,7 +3,7 @@
 A request message becomes the same plain dict a JSON body would be and goes through the same pydantic model
 (``service.schemas``) and the same model-dependent checks (``service.convert``); their errors carry HTTP-style
 locations (``["body", "agents", 0, "history", 3, 0]``), which ``field_path`` spells as protobuf field paths
-(``agents[0].history[3].x``). Responses are flat packed arrays (see ``service/proto/reachcast.proto``):
+(``agents[0].history[3].x``). Responses are flat packed arrays (see ``clients/proto/reachcast.proto``):
 one ``extend`` per array instead of one message per point is what makes them cheap to build and parse.
 """
 
@@ -14,11 +14,11 @@ from typing import Any, TypeVar
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
+from clients.proto import reachcast_pb2 as pb
 from model.forecaster import SceneForecast
 from model.info import ModelInfo
 from service.batcher import Timing
 from service.errors import Loc, field_error, invalid
-from service.proto import reachcast_pb2 as pb
 from service.schemas import DecodeRequest, EncodeRequest, ForecastRequest, ModelInfoOut
 
 M = TypeVar("M", bound=BaseModel)

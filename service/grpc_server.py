@@ -31,6 +31,8 @@ from google.rpc import error_details_pb2, status_pb2
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from prometheus_client import Counter, Histogram
 
+from clients.proto import reachcast_pb2 as pb
+from clients.proto import reachcast_pb2_grpc as pb_grpc
 from service.batcher import CancelToken
 from service.convert import decode_inputs, encode_inputs, forecast_input
 from service.errors import TYPE_BASE, ProblemError
@@ -46,8 +48,6 @@ from service.grpc_convert import (
 )
 from service.metrics import LATENCY_BUCKETS
 from service.model_service import ModelService, draw_seed
-from service.proto import reachcast_pb2 as pb
-from service.proto import reachcast_pb2_grpc as pb_grpc
 from service.settings import Settings
 
 logger = logging.getLogger("reachcast.grpc")

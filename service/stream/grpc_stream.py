@@ -15,7 +15,7 @@ from typing import Any
 
 import grpc
 
-from service.proto import reachcast_pb2 as pb
+from clients.proto import reachcast_pb2 as pb
 from service.stream.hub import StreamHub
 from service.stream.protocol import encode
 from service.stream.session import Close, Session

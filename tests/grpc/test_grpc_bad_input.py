@@ -17,8 +17,8 @@ from google.rpc import error_details_pb2, status_pb2
 
 from clients.client import agent_body, decode_items, forecast_body
 from clients.grpc_client import GrpcApiError
-from service.proto import reachcast_pb2 as pb
-from service.proto import reachcast_pb2_grpc as pb_grpc
+from clients.proto import reachcast_pb2 as pb
+from clients.proto import reachcast_pb2_grpc as pb_grpc
 from tests.grpc.conftest import MAX_AGENTS, MAX_BODY, MAX_SAMPLES
 
 NAN, INF = math.nan, math.inf

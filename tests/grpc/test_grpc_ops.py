@@ -16,9 +16,9 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from clients.grpc_client import AsyncGrpcClient, GrpcApiError, GrpcClient
+from clients.proto import reachcast_pb2 as pb
+from clients.proto import reachcast_pb2_grpc as pb_grpc
 from service.grpc_server import SERVICE_NAME
-from service.proto import reachcast_pb2 as pb
-from service.proto import reachcast_pb2_grpc as pb_grpc
 from service.settings import Settings
 from service.testing import LiveServer
 

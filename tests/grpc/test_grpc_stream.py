@@ -9,8 +9,8 @@ import grpc
 import pytest
 from websockets.sync.client import connect
 
-from service.proto import reachcast_pb2 as pb
-from service.proto import reachcast_pb2_grpc as pb_grpc
+from clients.proto import reachcast_pb2 as pb
+from clients.proto import reachcast_pb2_grpc as pb_grpc
 
 HELLO = {"type": "hello", "num_samples": 3, "seed": 21}
 

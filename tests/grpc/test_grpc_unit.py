@@ -10,14 +10,14 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from clients.grpc_client import GrpcApiError, field_loc
+from clients.proto import reachcast_pb2 as pb
+from clients.proto import reachcast_pb2_grpc as pb_grpc
 from service.batcher import DeadlineExceeded, QueueFull
 from service.errors import ProblemError, field_error, invalid
 from service.grpc_convert import field_path
 from service.grpc_server import SERVICE_NAME, GrpcFrontend, status_of
 from service.metrics import Metrics
 from service.model_service import ModelService
-from service.proto import reachcast_pb2 as pb
-from service.proto import reachcast_pb2_grpc as pb_grpc
 from service.settings import Settings
 
 

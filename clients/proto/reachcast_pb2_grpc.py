@@ -5,7 +5,7 @@
 import grpc
 import warnings
 
-from service.proto import reachcast_pb2 as service_dot_proto_dot_reachcast__pb2
+from clients.proto import reachcast_pb2 as clients_dot_proto_dot_reachcast__pb2
 
 GRPC_GENERATED_VERSION = '1.85.1'
 GRPC_VERSION = grpc.__version__
@@ -20,7 +20,7 @@ except ImportError:
 if _version_not_supported:
     raise RuntimeError(
         f'The grpc package installed is at version {GRPC_VERSION},'
-        + ' but the generated code in service/proto/reachcast_pb2_grpc.py depends on'
+        + ' but the generated code in clients/proto/reachcast_pb2_grpc.py depends on'
         + f' grpcio>={GRPC_GENERATED_VERSION}.'
         + f' Please upgrade your grpc module to grpcio>={GRPC_GENERATED_VERSION}'
         + f' or downgrade your generated code using grpcio-tools<={GRPC_VERSION}.'
@@ -38,28 +38,28 @@ class ReachcastStub:
         """
         self.Forecast = channel.unary_unary(
                 '/reachcast.v1.Reachcast/Forecast',
-                request_serializer=service_dot_proto_dot_reachcast__pb2.ForecastRequest.SerializeToString,
-                response_deserializer=service_dot_proto_dot_reachcast__pb2.ForecastResponse.FromString,
+                request_serializer=clients_dot_proto_dot_reachcast__pb2.ForecastRequest.SerializeToString,
+                response_deserializer=clients_dot_proto_dot_reachcast__pb2.ForecastResponse.FromString,
                 _registered_method=True)
         self.Encode = channel.unary_unary(
                 '/reachcast.v1.Reachcast/Encode',
-                request_serializer=service_dot_proto_dot_reachcast__pb2.EncodeRequest.SerializeToString,
-                response_deserializer=service_dot_proto_dot_reachcast__pb2.EncodeResponse.FromString,
+                request_serializer=clients_dot_proto_dot_reachcast__pb2.EncodeRequest.SerializeToString,
+                response_deserializer=clients_dot_proto_dot_reachcast__pb2.EncodeResponse.FromString,
                 _registered_method=True)
         self.Decode = channel.unary_unary(
                 '/reachcast.v1.Reachcast/Decode',
-                request_serializer=service_dot_proto_dot_reachcast__pb2.DecodeRequest.SerializeToString,
-                response_deserializer=service_dot_proto_dot_reachcast__pb2.DecodeResponse.FromString,
+                request_serializer=clients_dot_proto_dot_reachcast__pb2.DecodeRequest.SerializeToString,
+                response_deserializer=clients_dot_proto_dot_reachcast__pb2.DecodeResponse.FromString,
                 _registered_method=True)
         self.ModelInfo = channel.unary_unary(
                 '/reachcast.v1.Reachcast/ModelInfo',
-                request_serializer=service_dot_proto_dot_reachcast__pb2.ModelInfoRequest.SerializeToString,
-                response_deserializer=service_dot_proto_dot_reachcast__pb2.ModelInfoResponse.FromString,
+                request_serializer=clients_dot_proto_dot_reachcast__pb2.ModelInfoRequest.SerializeToString,
+                response_deserializer=clients_dot_proto_dot_reachcast__pb2.ModelInfoResponse.FromString,
                 _registered_method=True)
         self.Stream = channel.stream_stream(
                 '/reachcast.v1.Reachcast/Stream',
-                request_serializer=service_dot_proto_dot_reachcast__pb2.StreamMessage.SerializeToString,
-                response_deserializer=service_dot_proto_dot_reachcast__pb2.StreamMessage.FromString,
+                request_serializer=clients_dot_proto_dot_reachcast__pb2.StreamMessage.SerializeToString,
+                response_deserializer=clients_dot_proto_dot_reachcast__pb2.StreamMessage.FromString,
                 _registered_method=True)
 
 
@@ -102,28 +102,28 @@ def add_ReachcastServicer_to_server(servicer, server):
     rpc_method_handlers = {
             'Forecast': grpc.unary_unary_rpc_method_handler(
                     servicer.Forecast,
-                    request_deserializer=service_dot_proto_dot_reachcast__pb2.ForecastRequest.FromString,
-                    response_serializer=service_dot_proto_dot_reachcast__pb2.ForecastResponse.SerializeToString,
+                    request_deserializer=clients_dot_proto_dot_reachcast__pb2.ForecastRequest.FromString,
+                    response_serializer=clients_dot_proto_dot_reachcast__pb2.ForecastResponse.SerializeToString,
             ),
             'Encode': grpc.unary_unary_rpc_method_handler(
                     servicer.Encode,
-                    request_deserializer=service_dot_proto_dot_reachcast__pb2.EncodeRequest.FromString,
-                    response_serializer=service_dot_proto_dot_reachcast__pb2.EncodeResponse.SerializeToString,
+                    request_deserializer=clients_dot_proto_dot_reachcast__pb2.EncodeRequest.FromString,
+                    response_serializer=clients_dot_proto_dot_reachcast__pb2.EncodeResponse.SerializeToString,
             ),
             'Decode': grpc.unary_unary_rpc_method_handler(
                     servicer.Decode,
-                    request_deserializer=service_dot_proto_dot_reachcast__pb2.DecodeRequest.FromString,
-                    response_serializer=service_dot_proto_dot_reachcast__pb2.DecodeResponse.SerializeToString,
+                    request_deserializer=clients_dot_proto_dot_reachcast__pb2.DecodeRequest.FromString,
+                    response_serializer=clients_dot_proto_dot_reachcast__pb2.DecodeResponse.SerializeToString,
             ),
             'ModelInfo': grpc.unary_unary_rpc_method_handler(
                     servicer.ModelInfo,
-                    request_deserializer=service_dot_proto_dot_reachcast__pb2.ModelInfoRequest.FromString,
-                    response_serializer=service_dot_proto_dot_reachcast__pb2.ModelInfoResponse.SerializeToString,
+                    request_deserializer=clients_dot_proto_dot_reachcast__pb2.ModelInfoRequest.FromString,
+                    response_serializer=clients_dot_proto_dot_reachcast__pb2.ModelInfoResponse.SerializeToString,
             ),
             'Stream': grpc.stream_stream_rpc_method_handler(
                     servicer.Stream,
-                    request_deserializer=service_dot_proto_dot_reachcast__pb2.StreamMessage.FromString,
-                    response_serializer=service_dot_proto_dot_reachcast__pb2.StreamMessage.SerializeToString,
+                    request_deserializer=clients_dot_proto_dot_reachcast__pb2.StreamMessage.FromString,
+                    response_serializer=clients_dot_proto_dot_reachcast__pb2.StreamMessage.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -151,8 +151,8 @@ class Reachcast:
             request,
             target,
             '/reachcast.v1.Reachcast/Forecast',
-            service_dot_proto_dot_reachcast__pb2.ForecastRequest.SerializeToString,
-            service_dot_proto_dot_reachcast__pb2.ForecastResponse.FromString,
+            clients_dot_proto_dot_reachcast__pb2.ForecastRequest.SerializeToString,
+            clients_dot_proto_dot_reachcast__pb2.ForecastResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -178,8 +178,8 @@ class Reachcast:
             request,
             target,
             '/reachcast.v1.Reachcast/Encode',
-            service_dot_proto_dot_reachcast__pb2.EncodeRequest.SerializeToString,
-            service_dot_proto_dot_reachcast__pb2.EncodeResponse.FromString,
+            clients_dot_proto_dot_reachcast__pb2.EncodeRequest.SerializeToString,
+            clients_dot_proto_dot_reachcast__pb2.EncodeResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -205,8 +205,8 @@ class Reachcast:
             request,
             target,
             '/reachcast.v1.Reachcast/Decode',
-            service_dot_proto_dot_reachcast__pb2.DecodeRequest.SerializeToString,
-            service_dot_proto_dot_reachcast__pb2.DecodeResponse.FromString,
+            clients_dot_proto_dot_reachcast__pb2.DecodeRequest.SerializeToString,
+            clients_dot_proto_dot_reachcast__pb2.DecodeResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -232,8 +232,8 @@ class Reachcast:
             request,
             target,
             '/reachcast.v1.Reachcast/ModelInfo',
-            service_dot_proto_dot_reachcast__pb2.ModelInfoRequest.SerializeToString,
-            service_dot_proto_dot_reachcast__pb2.ModelInfoResponse.FromString,
+            clients_dot_proto_dot_reachcast__pb2.ModelInfoRequest.SerializeToString,
+            clients_dot_proto_dot_reachcast__pb2.ModelInfoResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -259,8 +259,8 @@ class Reachcast:
             request_iterator,
             target,
             '/reachcast.v1.Reachcast/Stream',
-            service_dot_proto_dot_reachcast__pb2.StreamMessage.SerializeToString,
-            service_dot_proto_dot_reachcast__pb2.StreamMessage.FromString,
+            clients_dot_proto_dot_reachcast__pb2.StreamMessage.SerializeToString,
+            clients_dot_proto_dot_reachcast__pb2.StreamMessage.FromString,
             options,
             channel_credentials,
             insecure,

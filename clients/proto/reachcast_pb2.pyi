@@ -36,7 +36,7 @@ class Agent(_message.Message):
     def __init__(self, id: _Optional[str] = ..., history: _Optional[_Iterable[_Union[Point, _Mapping]]] = ..., timestamps: _Optional[_Iterable[float]] = ..., context: _Optional[_Iterable[_Union[Vector, _Mapping]]] = ...) -> None: ...
 
 class ForecastRequest(_message.Message):
-    __slots__ = ("agents", "num_samples", "num_tokens", "guidance_scale", "seed", "return_tokens", "draw")
+    __slots__ = ("agents", "num_samples", "num_tokens", "guidance_scale", "seed", "return_tokens", "draw", "engine")
     AGENTS_FIELD_NUMBER: _ClassVar[int]
     NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     NUM_TOKENS_FIELD_NUMBER: _ClassVar[int]
@@ -44,6 +44,7 @@ class ForecastRequest(_message.Message):
     SEED_FIELD_NUMBER: _ClassVar[int]
     RETURN_TOKENS_FIELD_NUMBER: _ClassVar[int]
     DRAW_FIELD_NUMBER: _ClassVar[int]
+    ENGINE_FIELD_NUMBER: _ClassVar[int]
     agents: _containers.RepeatedCompositeFieldContainer[Agent]
     num_samples: int
     num_tokens: int
@@ -51,7 +52,8 @@ class ForecastRequest(_message.Message):
     seed: int
     return_tokens: bool
     draw: int
-    def __init__(self, agents: _Optional[_Iterable[_Union[Agent, _Mapping]]] = ..., num_samples: _Optional[int] = ..., num_tokens: _Optional[int] = ..., guidance_scale: _Optional[float] = ..., seed: _Optional[int] = ..., return_tokens: _Optional[bool] = ..., draw: _Optional[int] = ...) -> None: ...
+    engine: str
+    def __init__(self, agents: _Optional[_Iterable[_Union[Agent, _Mapping]]] = ..., num_samples: _Optional[int] = ..., num_tokens: _Optional[int] = ..., guidance_scale: _Optional[float] = ..., seed: _Optional[int] = ..., return_tokens: _Optional[bool] = ..., draw: _Optional[int] = ..., engine: _Optional[str] = ...) -> None: ...
 
 class AgentForecast(_message.Message):
     __slots__ = ("id", "num_samples", "horizon", "trajectories", "num_tokens", "tokens", "feasibility", "weights")
@@ -196,7 +198,7 @@ class Limits(_message.Message):
     def __init__(self, max_agents: _Optional[int] = ..., max_samples: _Optional[int] = ..., max_body_bytes: _Optional[int] = ..., max_encode_tokens: _Optional[int] = ..., max_streams: _Optional[int] = ..., max_draw: _Optional[int] = ...) -> None: ...
 
 class ModelInfoResponse(_message.Message):
-    __slots__ = ("name", "version", "checkpoint_sha256", "dt", "obs_steps", "min_history", "chunk_steps", "max_tokens", "default_tokens", "codebook_size", "context_dim", "context_source", "denoiser", "diffusion_steps", "default_guidance_scale", "reachable_sets", "limits", "metrics", "selection", "default_draw", "kind", "precision", "generator")
+    __slots__ = ("name", "version", "checkpoint_sha256", "dt", "obs_steps", "min_history", "chunk_steps", "max_tokens", "default_tokens", "codebook_size", "context_dim", "context_source", "denoiser", "diffusion_steps", "default_guidance_scale", "reachable_sets", "limits", "metrics", "selection", "default_draw", "kind", "precision", "generator", "engines", "default_engine", "guidable_engines")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     CHECKPOINT_SHA256_FIELD_NUMBER: _ClassVar[int]
@@ -220,6 +222,9 @@ class ModelInfoResponse(_message.Message):
     KIND_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
     GENERATOR_FIELD_NUMBER: _ClassVar[int]
+    ENGINES_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_ENGINE_FIELD_NUMBER: _ClassVar[int]
+    GUIDABLE_ENGINES_FIELD_NUMBER: _ClassVar[int]
     name: str
     version: str
     checkpoint_sha256: str
@@ -243,7 +248,10 @@ class ModelInfoResponse(_message.Message):
     kind: str
     precision: str
     generator: str
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., dt: _Optional[float] = ..., obs_steps: _Optional[int] = ..., min_history: _Optional[int] = ..., chunk_steps: _Optional[int] = ..., max_tokens: _Optional[int] = ..., default_tokens: _Optional[int] = ..., codebook_size: _Optional[int] = ..., context_dim: _Optional[int] = ..., context_source: _Optional[str] = ..., denoiser: _Optional[str] = ..., diffusion_steps: _Optional[int] = ..., default_guidance_scale: _Optional[float] = ..., reachable_sets: _Optional[_Iterable[_Union[ReachableSet, _Mapping]]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., metrics: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., selection: _Optional[str] = ..., default_draw: _Optional[int] = ..., kind: _Optional[str] = ..., precision: _Optional[str] = ..., generator: _Optional[str] = ...) -> None: ...
+    engines: _containers.RepeatedScalarFieldContainer[str]
+    default_engine: str
+    guidable_engines: _containers.RepeatedScalarFieldContainer[str]
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., dt: _Optional[float] = ..., obs_steps: _Optional[int] = ..., min_history: _Optional[int] = ..., chunk_steps: _Optional[int] = ..., max_tokens: _Optional[int] = ..., default_tokens: _Optional[int] = ..., codebook_size: _Optional[int] = ..., context_dim: _Optional[int] = ..., context_source: _Optional[str] = ..., denoiser: _Optional[str] = ..., diffusion_steps: _Optional[int] = ..., default_guidance_scale: _Optional[float] = ..., reachable_sets: _Optional[_Iterable[_Union[ReachableSet, _Mapping]]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., metrics: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., selection: _Optional[str] = ..., default_draw: _Optional[int] = ..., kind: _Optional[str] = ..., precision: _Optional[str] = ..., generator: _Optional[str] = ..., engines: _Optional[_Iterable[str]] = ..., default_engine: _Optional[str] = ..., guidable_engines: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class StreamMessage(_message.Message):
     __slots__ = ("json",)
