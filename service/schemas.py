@@ -78,6 +78,10 @@ class ForecastRequest(_Request):
     draw: Annotated[JsonInt | None, Field(
         ge=1, description="num_samples .. limits.max_draw: draw this many samples and return num_samples "
         "representatives of them; null: num_samples")] = None
+    engine: Annotated[str | None, Field(
+        description='one of GET /v1/model\'s "engines": it alone then draws the samples, and guidance_scale > 0 '
+        "with an engine that cannot be guided is a 422; null: default_engine, except that a request with "
+        "guidance_scale > 0 goes to a guidable engine when the default cannot be guided")] = None
     seed: Annotated[JsonInt | None, Field(
         description="same seed, same response (any integer, taken modulo 2**63); null: a random seed")] = None
     return_tokens: StrictBool = True
