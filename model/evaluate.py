@@ -1,15 +1,10 @@
-"""Evaluation on ETH/UCY test data: minADE/minFDE@K, multimodality, feasibility, and the CV and CV-S
-baselines on the same windows in the same run (DESIGN §5).
+"""Evaluation on ETH/UCY data: minADE/minFDE@K, multimodality, feasibility, and the CV and CV-S baselines on
+the same windows in the same run, the way ``reachcast eval`` and the accuracy benchmark score a model.
 
-Two paths:
-
-- **instants** (``evaluate_scene``, the benchmark protocol): one request per test instant, built as a
-  tracker would send it (``model.instants``): every pedestrian visible then, short tracks included,
-  the context computed by the Forecaster from those agents, exactly as the service does. Each request
-  has its own seed, derived from the base seed. This is what a caller gets.
-- **windows** (``test_windows`` / ``forecast_windows``): batches of windows with the social context the
-  recording gives (built from every track, also those a caller never sends). NOT what a caller gets;
-  kept for the older diagnostic scripts (guidance and policy sweeps), which compare variants on it.
+One request per test instant, built as a tracker would send it (``model.instants``): every pedestrian
+visible then, short tracks included, the context computed by the Forecaster from those agents, exactly
+as the service does. Each request has its own seed, derived from the base seed. So a score is what a
+caller of the service gets, not what a model does with context no caller can send.
 
 Feasibility needs reachable sets: a model without them scores None in both feasibility columns.
 ``trained_on`` names the recordings a checkpoint was trained on that a test scene also holds.
@@ -17,7 +12,6 @@ Feasibility needs reachable sets: a model without them scores None in both feasi
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from model.data.splits import load_split, split_files
-from model.data.windows import Windows, make_windows
+from model.data.windows import Windows
 from model.forecaster import Forecaster, SceneRequest
 from model.instants import Instant, instants
 from model.metrics import constant_velocity, constant_velocity_sampled, min_ade_fde, multimodality
@@ -38,41 +32,10 @@ class EvalSpec:
     num_samples: int = 20
     seed: int = 0
     guidance_scale: float | None = None  # None: the checkpoint's default
-    batch_windows: int = 64  # windows per forecast call (windows path)
-    max_windows: int = 0  # windows path: 0 all; else an evenly spaced subset (stated in the results)
     draw: int = 0  # samples drawn per agent before choosing num_samples representatives; 0: num_samples
-    max_instants: int = 0  # instants path: 0 all; else that many evenly spaced instants per scene
-    batch_agents: int = 256  # instants path: agents per Forecaster call (the service's max_batch_agents)
+    max_instants: int = 0  # 0 all; else that many evenly spaced instants per scene
+    batch_agents: int = 256  # agents per Forecaster call, as the service's max_batch_agents
     split: str = "test"  # the scene's split scored: "test" (benchmarks), or "val" (choosing settings)
-
-
-def test_windows(fc: Forecaster, data_dir: str, scene: str, spec: EvalSpec) -> Windows:
-    cfg = dataclasses.replace(fc.data_cfg, future_steps=spec.future_steps, min_future_steps=spec.future_steps)
-    w = make_windows(load_split(data_dir, scene, spec.split), cfg)
-    if spec.max_windows and len(w) > spec.max_windows:
-        w = w.select(np.linspace(0, len(w) - 1, spec.max_windows).round().astype(int))
-    return w
-
-
-def forecast_windows(fc: Forecaster, w: Windows, spec: EvalSpec, progress: bool = False):
-    """Samples (N, K, T, 2) and feasibility (N, K) (None without reachable sets) of every window, batched,
-    seeded per batch.
-
-    The windows path: the recording's own context, not what a caller gets (see the module docstring).
-    """
-    obs = fc.data_cfg.obs_steps
-    tau = spec.future_steps // fc.geo.chunk_steps
-    scale = fc.info.default_guidance_scale if spec.guidance_scale is None else spec.guidance_scale
-    samples, feas = [], []
-    starts = range(0, len(w), spec.batch_windows)
-    for b, i in enumerate(tqdm(starts, desc="forecast", disable=not progress)):
-        sl = slice(i, i + spec.batch_windows)
-        req = SceneRequest(list(w.history[sl]), spec.num_samples, tau, scale, spec.seed * 100003 + b,
-                           contexts=list(w.context[sl, :obs]), draw=spec.draw)
-        out = fc.forecast([req])[0]
-        samples.append(out.trajectories)
-        feas.append(out.feasibility)
-    return np.concatenate(samples), _concat(feas)
 
 
 def _concat(parts: list[np.ndarray | None]) -> np.ndarray | None:
@@ -124,7 +87,7 @@ def forecast_instants(fc: Forecaster, insts: list[Instant], spec: EvalSpec,
 
 
 def evaluate_scene(fc: Forecaster, data_dir: str, scene: str, spec: EvalSpec, progress: bool = False) -> dict:
-    """Metrics of the model and the CV / CV-S baselines on one scene's test instants (the service path)."""
+    """Metrics of the model and the CV / CV-S baselines on one scene's test instants, as the service answers."""
     insts = scene_instants(fc, data_dir, scene, spec)
     t0 = time.time()
     w, samples, feas = forecast_instants(fc, insts, spec, progress)
@@ -133,18 +96,9 @@ def evaluate_scene(fc: Forecaster, data_dir: str, scene: str, spec: EvalSpec, pr
     return out
 
 
-def evaluate_scene_windows(fc: Forecaster, data_dir: str, scene: str, spec: EvalSpec,
-                           progress: bool = False) -> dict:
-    """``evaluate_scene`` on the windows path (the recording's context; NOT what a caller gets)."""
-    w = test_windows(fc, data_dir, scene, spec)
-    t0 = time.time()
-    samples, feas = forecast_windows(fc, w, spec, progress)
-    return score_windows(fc, w, samples, feas, spec, scene, time.time() - t0)
-
-
 def score_windows(fc: Forecaster, w: Windows, samples: np.ndarray, feas: np.ndarray | None, spec: EvalSpec,
                   scene: str, seconds: float) -> dict:
-    """evaluate_scene's metrics from samples already drawn by forecast_windows (for callers that keep them).
+    """evaluate_scene's metrics from samples already drawn by forecast_instants (for callers that keep them).
 
     Distances in meters; both feasibility values are None for a model without reachable sets.
     """

@@ -8,7 +8,7 @@ from model.config import DataConfig
 from model.data.synthetic import synthetic_recordings
 from model.data.windows import make_windows
 from model.diffusion.history import feature_dim, history_features, truncate_features
-from model.evaluate import EvalSpec, forecast_windows
+from model.forecaster import SceneRequest
 from model.metrics import min_ade_fde
 
 
@@ -16,7 +16,10 @@ def test_tiny_policy_beats_uniform_random_tokens(tiny_forecaster):
     fc = tiny_forecaster
     w = make_windows(synthetic_recordings(123, n_recordings=2), DataConfig(future_steps=12, min_future_steps=12))
     k = 3  # few samples: random tokens rarely land near the truth by luck
-    samples, _ = forecast_windows(fc, w, EvalSpec(future_steps=12, num_samples=k, seed=0))
+    req = SceneRequest(list(w.history), num_samples=k, num_tokens=3, seed=0,
+                       guidance_scale=fc.info.default_guidance_scale,
+                       contexts=list(w.context[:, :w.history.shape[1]]))
+    samples = fc.forecast([req])[0].trajectories  # (N, k, 12, 2)
     rng = np.random.default_rng(0)
     rand_tok = rng.integers(0, fc.codec.cfg.codebook_size, (len(w) * k, 3))
     hist = np.repeat(w.history, k, 0)
