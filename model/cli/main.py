@@ -189,6 +189,9 @@ def build_parser(*more_commands: Callable[[argparse._SubParsersAction], object])
     from model.cli.eval import add_eval_parser
 
     add_eval_parser(sub)
+    from model.cli.data import add_data_parser
+
+    add_data_parser(sub)
     from model.cli.brs import add_brs_parser
 
     add_brs_parser(sub)
