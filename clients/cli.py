@@ -7,6 +7,10 @@ agents. ``forecast`` sends the pedestrians present in the recording's last frame
 with less than min_history points are left out, with a note). With ``--frame-dt`` the frames become timestamps
 and the service resamples them to the model's dt; without it, each agent's rows are taken as consecutive
 points dt apart. ``replay`` streams the whole recording through /v1/stream (see ``clients.replay``).
+
+Both take the forecast options ``--num-samples``, ``--num-tokens``, ``--guidance-scale``, ``--engine`` (what
+draws the samples: ``policy``, ``set``, ... as ``GET /v1/model`` lists them) and ``--seed``; one left out is
+the service's default. ``replay`` sends them in its stream's hello, so they hold for every forecast.
 """
 
 from __future__ import annotations
@@ -17,10 +21,11 @@ import json
 import os
 import sys
 from collections.abc import Sequence
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-from clients.client import ApiError, ReachcastClient
+from clients.client import ApiError, ForecastOptions, ReachcastClient
 from clients.recording import frames, last_frame_tracks, read_rows, tracks
 
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -64,6 +69,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-tokens", type=int, help="forecast length in tokens (default: the model's default_tokens)")
     p.add_argument("--guidance-scale", type=float,
                    help="reachability guidance; 0 is off (default: the model's default_guidance_scale)")
+    p.add_argument("--engine", help="what draws the samples: one of the model's engines (GET /v1/model), such as "
+                   "policy (can be guided) or set (default: the model's default_engine, or a guidable engine "
+                   "when --guidance-scale is above 0)")
     p.add_argument("--seed", type=int, help="same seed, same answer (default: a random seed, reported back)")
 
 
@@ -95,8 +103,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _options(args: argparse.Namespace) -> dict[str, Any]:
-    names = ("num_samples", "num_tokens", "guidance_scale", "seed")
-    return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
+    """The forecast options given on the command line (``ForecastOptions`` names); the rest stay the service's."""
+    given = {f.name: getattr(args, f.name, None) for f in fields(ForecastOptions)}
+    return {name: value for name, value in given.items() if value is not None}
 
 
 def _print_problem(exc: ApiError) -> None:

@@ -12,7 +12,7 @@ import asyncio
 import email.utils
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import httpx
@@ -62,6 +62,39 @@ class EncodeOutcome:
     fde: float
 
 
+@dataclass(frozen=True)
+class ForecastOptions:
+    """What a forecast asks for beside its agents: the options of ``POST /v1/forecast``, of gRPC ``Forecast``
+    and of a stream's ``hello``. None leaves the choice to the service (its value is in ``GET /v1/model``).
+
+    ``num_samples``: trajectories per agent, 1 .. limits.max_samples.
+    ``num_tokens``: the forecast's length in tokens, 1 .. max_tokens (the horizon is num_tokens * chunk_steps
+    points); None: default_tokens.
+    ``guidance_scale``: reachability guidance, 0 .. 1000, 0 is off; None: default_guidance_scale.
+    ``draw``: samples drawn per agent, num_samples .. limits.max_draw, of which num_samples representatives
+    are returned with their weights; None: num_samples.
+    ``engine``: what draws the samples, one of the model's ``engines`` (such as "policy", the diffusion
+    policy that can be guided, or "set", the set generator); an engine that cannot be guided refuses
+    guidance_scale > 0. None: default_engine, or a guidable engine for a guided request when the default
+    cannot be guided.
+    ``seed``: the same request with the same seed gives the same answer; None: the service draws one and
+    reports it (``ForecastResult.seed``).
+    ``return_tokens``: whether each sample's tokens come back.
+    """
+
+    num_samples: int = 20
+    num_tokens: int | None = None
+    guidance_scale: float | None = None
+    draw: int | None = None
+    engine: str | None = None
+    seed: int | None = None
+    return_tokens: bool = True
+
+    def given(self) -> Json:
+        """The options that are not None, by name: the JSON body's (or the proto message's) fields."""
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+
 def _listify(value: Any) -> Any:
     return value.tolist() if isinstance(value, np.ndarray) else value
 
@@ -71,18 +104,9 @@ def agent_body(agent: Mapping[str, Any]) -> Json:
     return {k: _listify(v) for k, v in agent.items() if v is not None}
 
 
-def forecast_body(agents: Sequence[Mapping[str, Any]], *, num_samples: int = 20,
-                  num_tokens: int | None = None, guidance_scale: float | None = None,
-                  seed: int | None = None, return_tokens: bool = True, draw: int | None = None) -> Json:
-    body: Json = {"agents": [agent_body(a) for a in agents], "num_samples": num_samples,
-                  "seed": seed, "return_tokens": return_tokens}
-    if draw is not None:
-        body["draw"] = draw
-    if num_tokens is not None:
-        body["num_tokens"] = num_tokens
-    if guidance_scale is not None:
-        body["guidance_scale"] = guidance_scale
-    return body
+def forecast_body(agents: Sequence[Mapping[str, Any]], **options: Any) -> Json:
+    """The JSON body of a forecast; ``options``: the fields of ``ForecastOptions`` (TypeError for another)."""
+    return {"agents": [agent_body(a) for a in agents], **ForecastOptions(**options).given()}
 
 
 def decode_items(histories: Sequence[Any], tokens: Sequence[Any]) -> list[Json]:
@@ -205,8 +229,10 @@ class ReachcastClient(_Base):
         return self.request("GET", "/v1/model")
 
     def forecast(self, agents: Sequence[Mapping[str, Any]], **options: Any) -> ForecastResult:
-        """``agents``: dicts with ``id``, ``history`` and optionally ``timestamps``/``context``;
-        ``options``: num_samples, num_tokens, guidance_scale, seed, return_tokens, draw."""
+        """``agents``: dicts with ``id``, ``history`` and optionally ``timestamps``/``context``; ``options``:
+        those of ``ForecastOptions``: num_samples, num_tokens, guidance_scale, draw, engine, seed,
+        return_tokens (``engine="set"`` asks the set generator for the samples, ``engine="policy"`` the
+        diffusion policy; ``model()["engines"]`` lists what the served model has)."""
         return parse_forecast(self.request("POST", "/v1/forecast", forecast_body(agents, **options)))
 
     def encode(self, items: Sequence[Mapping[str, Any]]) -> list[EncodeOutcome]:
@@ -258,6 +284,7 @@ class AsyncReachcastClient(_Base):
         return await self.request("GET", "/v1/model")
 
     async def forecast(self, agents: Sequence[Mapping[str, Any]], **options: Any) -> ForecastResult:
+        """As ``ReachcastClient.forecast``: ``options`` are those of ``ForecastOptions`` (engine included)."""
         return parse_forecast(await self.request("POST", "/v1/forecast", forecast_body(agents, **options)))
 
     async def encode(self, items: Sequence[Mapping[str, Any]]) -> list[EncodeOutcome]:

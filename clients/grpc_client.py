@@ -24,7 +24,7 @@ from google.protobuf.message import Message
 from google.rpc import error_details_pb2, status_pb2
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from clients.client import AgentForecast, ApiError, EncodeOutcome, ForecastResult, Json
+from clients.client import AgentForecast, ApiError, EncodeOutcome, ForecastOptions, ForecastResult, Json
 from clients.proto import reachcast_pb2 as pb
 from clients.proto import reachcast_pb2_grpc as pb_grpc
 
@@ -140,21 +140,11 @@ def agent_message(agent: Mapping[str, Any]) -> pb.Agent:
                     timestamps=[] if stamps is None else np.asarray(stamps, dtype=np.float64).tolist())
 
 
-def forecast_message(agents: Sequence[Mapping[str, Any]], *, num_samples: int = 20, num_tokens: int | None = None,
-                     guidance_scale: float | None = None, seed: int | None = None,
-                     return_tokens: bool = True, draw: int | None = None) -> pb.ForecastRequest:
-    """The request of ``forecast``; the same arguments as the HTTP client's ``forecast_body``."""
-    msg = pb.ForecastRequest(agents=[agent_message(a) for a in agents], num_samples=num_samples,
-                             return_tokens=return_tokens)
-    if num_tokens is not None:
-        msg.num_tokens = num_tokens
-    if guidance_scale is not None:
-        msg.guidance_scale = guidance_scale
-    if seed is not None:
-        msg.seed = seed
-    if draw is not None:
-        msg.draw = draw
-    return msg
+def forecast_message(agents: Sequence[Mapping[str, Any]], **options: Any) -> pb.ForecastRequest:
+    """The request of ``forecast``; ``options``: the fields of ``ForecastOptions``, as the HTTP client's
+    ``forecast_body`` takes them (TypeError for another). An option left None stays unset in the message, so
+    the server applies its default."""
+    return pb.ForecastRequest(agents=[agent_message(a) for a in agents], **ForecastOptions(**options).given())
 
 
 def encode_message(items: Sequence[Mapping[str, Any]]) -> pb.EncodeRequest:
@@ -259,7 +249,9 @@ class GrpcClient(_Base):
         return parse_model(self.call("ModelInfo", pb.ModelInfoRequest()))
 
     def forecast(self, agents: Sequence[Mapping[str, Any]], **options: Any) -> ForecastResult:
-        """As ``ReachcastClient.forecast``: num_samples, num_tokens, guidance_scale, seed, return_tokens, draw."""
+        """As ``ReachcastClient.forecast``; ``options`` are those of ``ForecastOptions``: num_samples,
+        num_tokens, guidance_scale, draw, engine, seed, return_tokens (``engine`` one of ``model()["engines"]``;
+        an unknown one, or guidance with an engine that cannot be guided, is INVALID_ARGUMENT naming it)."""
         return parse_forecast(self.call("Forecast", forecast_message(agents, **options)))
 
     def encode(self, items: Sequence[Mapping[str, Any]]) -> list[EncodeOutcome]:
@@ -313,6 +305,7 @@ class AsyncGrpcClient(_Base):
         return parse_model(await self.call("ModelInfo", pb.ModelInfoRequest()))
 
     async def forecast(self, agents: Sequence[Mapping[str, Any]], **options: Any) -> ForecastResult:
+        """As ``GrpcClient.forecast``: ``options`` are those of ``ForecastOptions`` (engine included)."""
         return parse_forecast(await self.call("Forecast", forecast_message(agents, **options)))
 
     async def encode(self, items: Sequence[Mapping[str, Any]]) -> list[EncodeOutcome]:

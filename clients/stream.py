@@ -26,7 +26,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection as SyncConnection
 from websockets.sync.client import connect as sconnect
 
-from clients.client import AgentForecast, parse_agent_forecasts
+from clients.client import AgentForecast, ForecastOptions, parse_agent_forecasts
 
 Json = dict[str, Any]
 Agents = Mapping[str, Sequence[float]] | Sequence[tuple[str, float, float]]
@@ -82,8 +82,14 @@ def frame_message(t: float, agents: Agents) -> Json:
             "agents": [{"id": str(i), "x": float(p[0]), "y": float(p[1])} for i, p in items]}
 
 
-def hello_message(options: Mapping[str, Any]) -> Json:
-    return {"type": "hello", **{k: v for k, v in options.items() if v is not None}}
+def hello_message(track_timeout_s: float | None = None, **options: Any) -> Json:
+    """A session's ``hello``: ``options`` are its forecast options, those of ``ForecastOptions`` (engine
+    included; TypeError for another), and ``track_timeout_s`` the seconds a track may go unseen before it is
+    dropped. None leaves a choice to the service."""
+    hello: Json = {"type": "hello", **ForecastOptions(**options).given()}
+    if track_timeout_s is not None:
+        hello["track_timeout_s"] = track_timeout_s
+    return hello
 
 
 def parse_message(text: str | bytes) -> StreamForecast:
@@ -115,18 +121,20 @@ def _closed(exc: ConnectionClosed) -> StreamClosed:
 
 class _Options:
     def __init__(self, base_url: str, *, api_key: str | None = None, open_timeout_s: float = 30.0,
-                 **options: Any) -> None:
+                 track_timeout_s: float | None = None, **options: Any) -> None:
         self.url = ws_url(base_url)
         self.api_key = api_key
         self.open_timeout_s = open_timeout_s
-        self.options = options
+        self.hello = hello_message(track_timeout_s, **options)
         self.ready: Json = {}
         self._ws = None
 
 
 class ReachcastStream(_Options):
-    """One async stream session. ``options``: the hello fields (num_samples, num_tokens, guidance_scale, draw,
-    seed, track_timeout_s, return_tokens). ``ready`` holds the server's ready message once entered."""
+    """One async stream session. ``options``: the session's forecast options, those of ``ForecastOptions``
+    (num_samples, num_tokens, guidance_scale, draw, engine, seed, return_tokens), sent in its hello with
+    ``track_timeout_s``; ``engine="set"``, say, has the set generator draw every forecast of the session.
+    ``ready`` holds the server's ready message once entered."""
 
     _ws: ClientConnection | None
 
@@ -134,7 +142,7 @@ class ReachcastStream(_Options):
         self._ws = await aconnect(self.url, additional_headers=_headers(self.api_key),
                                   open_timeout=self.open_timeout_s, max_size=None)
         try:
-            await self._ws.send(json.dumps(hello_message(self.options)))
+            await self._ws.send(json.dumps(self.hello))
             self.ready = _ready(await self._ws.recv())
         except ConnectionClosed as exc:
             await self._ws.close()
@@ -190,7 +198,7 @@ class SyncReachcastStream(_Options):
         self._ws = sconnect(self.url, additional_headers=_headers(self.api_key),
                             open_timeout=self.open_timeout_s, max_size=None, legacy=True)
         try:
-            self._ws.send(json.dumps(hello_message(self.options)))
+            self._ws.send(json.dumps(self.hello))
             self.ready = _ready(self._ws.recv())
         except ConnectionClosed as exc:
             self._ws.close()

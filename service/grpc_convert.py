@@ -24,7 +24,8 @@ from service.schemas import DecodeRequest, EncodeRequest, ForecastRequest, Model
 M = TypeVar("M", bound=BaseModel)
 POINT_FIELDS = frozenset({"history", "future"})  # repeated Point: index 0/1 below them is .x/.y
 VECTOR_FIELDS = frozenset({"context"})  # repeated Vector: an index below them is .values[i]
-OPTIONAL_FORECAST_FIELDS = ("num_samples", "num_tokens", "guidance_scale", "seed", "return_tokens", "draw")
+# The request's options beside its agents: the fields with presence, so an unset one takes the HTTP default.
+OPTIONAL_FORECAST_FIELDS = tuple(f.name for f in pb.ForecastRequest.DESCRIPTOR.fields if f.has_presence)
 
 
 def field_path(loc: Loc) -> str:
@@ -74,7 +75,7 @@ def forecast_request(msg: pb.ForecastRequest) -> ForecastRequest:
     """The HTTP request model of ``msg``; raises the same 422 ``ProblemError`` as HTTP."""
     body: dict[str, Any] = {"agents": [_agent(a) for a in msg.agents]}
     for name in OPTIONAL_FORECAST_FIELDS:
-        if msg.HasField(name):  # unset optionals take the HTTP defaults
+        if msg.HasField(name):
             body[name] = getattr(msg, name)
     return _validated(ForecastRequest, body)
 
