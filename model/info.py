@@ -85,14 +85,14 @@ class ModelInfo:
         cannot be guided. ValueError for an engine the model lacks, or guidance the engine cannot give.
         """
         if engine is None:
-            if guidance_scale > 0 and self.default_engine not in self.guidable_engines and self.guidable_engines:
+            engine = self.default_engine
+            if guidance_scale > 0 and engine not in self.guidable_engines and self.guidable_engines:
                 return self.guidable_engines[0]
-            return self.default_engine
-        if engine not in self.engines:
+        elif engine not in self.engines:
             raise ValueError(f"engine must be one of {list(self.engines)}, got {engine!r}")
         if guidance_scale > 0 and engine not in self.guidable_engines:
-            raise ValueError(f"engine {engine!r} cannot be guided: guidance_scale must be 0 with it, got "
-                             f"{guidance_scale}")
+            why = "it has no reachable sets" if not self.reachable_sets else f"engine {engine!r} cannot be guided"
+            raise ValueError(f"guidance_scale must be 0 for this model: {why}; got {guidance_scale}")
         return engine
 
     def as_dict(self) -> dict[str, Any]:
@@ -121,13 +121,15 @@ def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: In
     """
     engines = engines or (kind,)
     default_engine = inference.generator if inference.generator in engines else engines[0]
+    # A default request is guided only where its engine can be, and only with reachable sets.
+    guided_default = reach is not None and default_engine in guidable_engines
     return ModelInfo(
         name=manifest.get("name", kind), kind=kind, version=manifest.get("version", "0"),
         checkpoint_sha256=checkpoint_sha256, dt=data_cfg.dt, obs_steps=data_cfg.obs_steps,
         min_history=data_cfg.min_history, chunk_steps=chunk_steps, max_tokens=max_tokens,
         default_tokens=inference.default_tokens, codebook_size=codebook_size, context_dim=data_cfg.context_dim,
         context_source=inference.context_source, denoiser=denoiser, diffusion_steps=diffusion_steps,
-        default_guidance_scale=inference.default_guidance_scale if reach is not None else 0.0,
+        default_guidance_scale=inference.default_guidance_scale if guided_default else 0.0,
         reachable_sets=reachable_sets(reach), selection=selection_method(inference.selection),
         default_draw=inference.default_draw, precision=precision, metrics=dict(manifest.get("metrics", {})),
         generator=inference.generator if kind == "reachcast" else kind, engines=tuple(engines),

@@ -15,8 +15,7 @@ train the generator for the best of K from the start (MoFlow's IMLE student, LED
    of ADE + ``fde_weight`` * FDE, for each horizon of ``horizons`` the window reaches (one model serves
    8→12 and 8→24), averaged over windows and horizons. Only the nearest draw learns from a window, which is
    what spreads the draws over the futures a history allows.
-4. Serving (``draw_world``, then ``encode_draws``; our ``Forecaster`` with ``inference.generator`` "set",
-   for unguided requests, and the ``set-generator`` checkpoints of ``model.baselines``): the draws are put in
+4. Serving (``draw_world``; the "set" engine of ``model.engines.setgen``): the draws are put in
    the world frame and encoded into the codec's tokens by closed-loop search, and the forecast is the decoded
    tokens, so that every trajectory is ``decode`` of its tokens (API.md) and the reachable sets score it as
    they score the policy's. With ``draw`` M > K the representatives are chosen among the M continuous draws
@@ -36,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.codec.chunking import ChunkGeometry, encode_search, indices_by_length
+from model.codec.chunking import indices_by_length
 from model.data.windows import Windows
 from model.diffusion.history import HistoryEncoder
 from model.frames import agent_frame, from_frame, to_frame
@@ -227,19 +226,3 @@ def draw_world_plan(members: tuple[SetGenerator, ...], features, plan: DrawPlan,
         flip = plan.mirrored[agent, draw][:, None, None]
         out[agent, draw] = np.where(flip, world * MIRROR, world)
     return out
-
-
-def encode_draws(world: np.ndarray, histories: list[np.ndarray], num_tokens: int, table: np.ndarray,
-                 geo: ChunkGeometry, beam: int) -> np.ndarray:
-    """Codec tokens ``(A * K, num_tokens)``, agent-major, of world draws ``(A, K, num_tokens * chunk_steps, 2)``.
-
-    Each draw is encoded after its agent's history by the closed-loop search (``beam``), which histories of
-    one length run together.
-    """
-    a, k, steps = world.shape[:3]
-    tokens = np.zeros((a, k, num_tokens), np.int64)
-    for idx in indices_by_length(histories):
-        rows = np.repeat(np.stack([histories[i] for i in idx]), k, 0)
-        tokens[idx] = encode_search(rows, world[idx].reshape(len(idx) * k, steps, 2), table, geo, beam).reshape(
-            len(idx), k, num_tokens)
-    return tokens.reshape(a * k, num_tokens)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from model.baselines.train import KINDS
 from model.cli.help import DefaultsHelpFormatter
 from model.config import TRAIN_CONTEXTS
-from model.loading import KINDS
 
 
 def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:

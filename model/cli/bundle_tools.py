@@ -58,18 +58,19 @@ def run_set_inference(args: argparse.Namespace) -> int:
 
 
 def run_attach_set_generator(args: argparse.Namespace) -> int:
-    from model.baselines.forecasters import SetGeneratorForecaster
     from model.bundle import attach_set_generator
+    from model.engines.registry import KINDS
+    from model.set_generator import KIND
 
-    sources = [SetGeneratorForecaster.load(s) for s in args.sources]
+    sources = [KINDS[KIND].load(s) for s in args.sources]
     metrics = [{**src.manifest.get("metrics", {}),
-                "trained_from": {"checkpoint_sha256": src.checkpoint_sha256,
+                "trained_from": {"checkpoint_sha256": src.identity,
                                  "train_config": src.manifest.get("train_config", {}),
                                  "provenance": src.manifest.get("provenance", {}),
                                  "build": src.manifest.get("build", [])}} for src in sources]
     changes = inference_changes(args)
     own = args.out or args.checkpoint
-    path = attach_set_generator(args.checkpoint, [src.model for src in sources],
+    path = attach_set_generator(args.checkpoint, [src.networks["model"] for src in sources],
                                 [src.codec.state_dict() for src in sources], metrics, changes,
                                 build_step(args, own), args.out)
     what = "set generator of " if len(sources) == 1 else f"{len(sources)} set generators (an ensemble) of "
@@ -94,7 +95,7 @@ def _seconds(items: list[str]) -> dict[str, float] | None:
 
 
 def run_upgrade(args: argparse.Namespace) -> int:
-    from model.loading import load_forecaster
+    from model.forecaster import load_forecaster
     from model.upgrade import Format1Facts, upgrade_checkpoint
 
     facts = Format1Facts(tuple(tuple(shlex.split(c)) for c in args.built_with), args.train_beam,

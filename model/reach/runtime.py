@@ -1,6 +1,6 @@
 """Reachable sets at serving time: feasibility of forecasts and the guidance hook of the sampler.
 
-Glue between the Forecaster (variable-length histories, tokens, the codec) and ``model.reach``
+Glue between the engines (variable-length histories, tokens, the codec's table) and ``model.reach``
 (fixed-shape tensors). Histories are left-padded to a common length and their real lengths passed
 on, so padding never counts as motion.
 """
@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from model.codec.chunking import decode_soft, decode_soft_and_vjp, unique_objects
+from model.codec.table import CodeTable
 from model.config import DataConfig, ReachConfig
 from model.diffusion.bits import code_log_probs, code_probs_vjp
 from model.diffusion.sampler import GuidanceHook
@@ -93,31 +94,31 @@ class ReachRuntime:
             self._compiled_gradient = compiled
         return self._compiled_gradient
 
-    def guidance_hook(self, forecaster, rows: HistoryRows, frame: tuple[np.ndarray, np.ndarray, np.ndarray],
-                      closed_form: bool = True):
+    def guidance_hook(self, code_table: CodeTable, rows: HistoryRows, frame: tuple[np.ndarray, np.ndarray, np.ndarray],
+                      *, bit_temperature: float, soft_decode: str, closed_form: bool = True,
+                      compiled: bool = False) -> GuidanceHook:
         """grad_log_p(A (B_g, tau, n_bits), k) -> (B_g, tau, n_bits) for these rows (unscaled).
 
-        rows: ``history_rows`` of the guided samples; frame: their ``start_frames`` (the Forecaster has
-        both already, for the final feasibility and the decoding). The relaxation (bit temperature, soft
-        decoding) is the forecaster's ``inference`` config. With the table decoding the gradient is
-        computed by hand (``closed_form``: the same derivatives as autograd, to float rounding, in a
-        fraction of the ops), its BRS lookup through ``compiled_gradient`` where the forecaster's
-        ``compile_guidance`` is on; ``closed_form=False`` and the code-vector decoding use autograd.
+        rows: ``history_rows`` of the guided samples; frame: their ``start_frames`` (the caller has both
+        already, for the final feasibility and the decoding). The relaxation of the bits: ``bit_temperature``
+        and ``soft_decode`` ("table": E[decoded chunk] over ``code_table``; "code_vector": the codec's decoder of
+        E[code vector], the paper's). With the table decoding the gradient is computed by hand
+        (``closed_form``: the same derivatives as autograd, to float rounding, in a fraction of the ops), its
+        BRS lookup through ``compiled_gradient`` where ``compiled``; otherwise autograd.
         """
-        codec = forecaster.codec
-        temperature = forecaster.inference.bit_temperature
-        if forecaster.inference.soft_decode == "table":
+        if soft_decode == "table":
             # E_p[decoder(code)]: one matmul with the decoded chunk table; equals the hard decoding
             # exactly once the code probabilities are one-hot.
-            table = forecaster.table_tensor.flatten(1)  # (n_codes, C * 2)
+            table = code_table.table_tensor.flatten(1)  # (n_codes, C * 2)
             if closed_form:
-                compiled = self.compiled_gradient() if forecaster.compile_guidance else None
-                return self._table_hook(table, temperature, forecaster.geo, rows, frame, compiled)
+                grad = self.compiled_gradient() if compiled else None
+                return self._table_hook(table, bit_temperature, code_table.geo, rows, frame, grad)
 
             def relative_chunks(probs: torch.Tensor) -> torch.Tensor:
                 return (probs @ table).unflatten(-1, (self.chunk_steps, 2))
         else:
             # decoder(E_p[code vector]): the relaxation as the paper describes it.
+            codec = code_table.codec
             codebook = codec.code_vectors().detach()
 
             def relative_chunks(probs: torch.Tensor) -> torch.Tensor:
@@ -125,8 +126,8 @@ class ReachRuntime:
 
         def decode_bits(bits: torch.Tensor) -> torch.Tensor:
             # bits -> code probabilities -> expected chunk -> chained world points
-            probs = code_log_probs(bits, temperature).exp()
-            return decode_soft(frame, relative_chunks(probs), forecaster.geo)
+            probs = code_log_probs(bits, bit_temperature).exp()
+            return decode_soft(frame, relative_chunks(probs), code_table.geo)
 
         return self.hook(decode_bits, rows)
 

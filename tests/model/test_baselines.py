@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -11,15 +12,14 @@ import torch
 
 from model.baselines.autoregressive import ARConfig
 from model.baselines.diffusion_bc import DiffusionBCConfig, agent_frames
-from model.baselines.forecasters import AutoregressiveForecaster, DiffusionBCForecaster
 from model.baselines.train import BaselineJob, BaselineTrainConfig, run_baseline_training
 from model.checkpoint import CheckpointError, identity_of, read_manifest, rewrite_bundle
 from model.codec.chunking import decode_from, start_frames
 from model.config import DataConfig
 from model.data.synthetic import synthetic_recordings
 from model.data.windows import make_windows
-from model.forecaster import SceneRequest
-from model.loading import load_forecaster
+from model.engines.registry import KINDS
+from model.forecaster import SceneRequest, load_forecaster
 from model.metrics import min_ade_fde
 
 TRAIN = BaselineTrainConfig(seed=0, epochs=8, batch_size=64, lr=3e-3, max_batches_per_epoch=20)
@@ -93,13 +93,14 @@ def _histories(n, seed, speed):
 def test_diffusion_bc_beats_gaussian_futures(dbc, test_windows):
     w = test_windows
     out = _forecast(dbc, w)
-    assert isinstance(dbc, DiffusionBCForecaster)
+    assert dbc.info.kind == "diffusion-bc" and dbc.info.engines == ("diffusion-bc",)
     assert out.trajectories.shape == (len(w), 10, 12, 2) and (out.tokens == -1).all()
     # Reference: the model's own prior, x ~ N(0, I) in normalised displacements, i.e. random steps
     # around the training data's mean step, placed in each agent's frame.
     origin, heading = agent_frames(list(w.history), dbc.geo.min_step)
     x = torch.randn((len(w) * 10, 12, 2), generator=torch.Generator().manual_seed(0))
-    ref = dbc.model.to_world(x, origin.repeat_interleave(10, 0), heading.repeat_interleave(10, 0))
+    net = dbc.engines["diffusion-bc"].model
+    ref = net.to_world(x, origin.repeat_interleave(10, 0), heading.repeat_interleave(10, 0))
     ref_ade, _ = min_ade_fde(ref.double().numpy().reshape(len(w), 10, 12, 2), w.future)
     ade, _ = min_ade_fde(out.trajectories, w.future)
     assert ade < 0.8 * ref_ade
@@ -108,7 +109,7 @@ def test_diffusion_bc_beats_gaussian_futures(dbc, test_windows):
 def test_autoregressive_beats_uniform_tokens(ar, test_windows):
     w = test_windows
     out = _forecast(ar, w)
-    assert isinstance(ar, AutoregressiveForecaster)
+    assert ar.info.kind == "autoregressive" and ar.info.guidable_engines == ()
     hists = [h for h in w.history for _ in range(10)]
     for i in range(0, len(hists), 37):  # trajectories are the codec's decode of the sampled tokens
         a, s = divmod(i, 10)
@@ -136,11 +137,10 @@ def test_same_seed_same_output_whatever_the_batch(name, scale, request):
 
 
 @pytest.mark.parametrize("name", ["dbc", "ar"])
-def test_save_load_round_trip(name, request, tmp_path):
+def test_a_copied_checkpoint_loads_and_answers_alike(name, request, tmp_path):
     fc = request.getfixturevalue(name)
-    again = load_forecaster(fc.save(tmp_path / "copy"))
-    assert type(again) is type(fc) and again.info.kind == fc.info.kind
-    assert again.model.cfg == fc.model.cfg and again.data_cfg == fc.data_cfg
+    again = load_forecaster(shutil.copytree(fc.loaded.path, tmp_path / "copy"))
+    assert again.info == fc.info and again.data_cfg == fc.data_cfg
     req = SceneRequest(_histories(4, 3, 1.0), 5, 3, 1.0 if name == "dbc" else 0.0, 21)  # AR cannot guide
     first, second = fc.forecast([req])[0], again.forecast([req])[0]
     np.testing.assert_array_equal(first.trajectories, second.trajectories)
@@ -176,9 +176,9 @@ def test_manifests_and_loading(dbc_path, ar_path, codec_bundle, dbc, ar, tmp_pat
     with pytest.raises(CheckpointError, match="unknown kind 'gan'"):
         load_forecaster(tmp_path / "odd")
     with pytest.raises(CheckpointError, match="expected 'diffusion-bc'"):
-        DiffusionBCForecaster.load(ar_path)
+        KINDS["diffusion-bc"].load(ar_path)
     with pytest.raises(ValueError, match="num_tokens"):
-        ar.forecast([SceneRequest(_histories(1, 0, 1.0), 2, ar.max_tokens + 1, 0.0, 0)])
+        ar.forecast([SceneRequest(_histories(1, 0, 1.0), 2, ar.info.max_tokens + 1, 0.0, 0)])
 
 
 def test_cli_trains_and_reports_bad_inputs(codec_bundle, tmp_path, capsys):
@@ -193,7 +193,7 @@ def test_cli_trains_and_reports_bad_inputs(codec_bundle, tmp_path, capsys):
     assert "unknown scene" in capsys.readouterr().err
     assert main(base + ["--codec-from", str(codec_bundle), "--epochs", "1", "--max-batches", "2",
                         "--d-model", "16", "--threads", "1"]) == 0
-    assert isinstance(load_forecaster(tmp_path / "ar"), AutoregressiveForecaster)
+    assert load_forecaster(tmp_path / "ar").info.kind == "autoregressive"
 
 
 @pytest.mark.parametrize("name", ["dbc", "ar"])
@@ -257,7 +257,6 @@ def test_the_cli_refuses_a_bad_recipe_option_before_training(codec_bundle, tmp_p
 
 
 def test_diffusion_bc_guides_by_its_own_plan_and_gain(dbc, codec_bundle):
-    import dataclasses
 
     from model.baselines.diffusion_bc import GUIDANCE_PLAN
     from model.bundle import load_model
@@ -266,15 +265,11 @@ def test_diffusion_bc_guides_by_its_own_plan_and_gain(dbc, codec_bundle):
     assert {k: getattr(inf, k) for k in GUIDANCE_PLAN} == GUIDANCE_PLAN  # not the codec bundle's (ours)
     assert load_model(codec_bundle).inference.guide_gain != inf.guide_gain  # the source's plan is ours, not copied
     hist = _histories(3, seed=0, speed=1.9)
-    saved = dbc.inference
-    try:  # the gain multiplies the scale, exactly as guide_gain does for ours: gain 4 at 0.5 is gain 1 at 2
-        dbc.inference = dataclasses.replace(saved, guide_gain=4.0)
-        a = dbc.forecast([SceneRequest(hist, 4, 3, 0.5, 3)])[0]
-        dbc.inference = dataclasses.replace(saved, guide_gain=1.0)
-        b = dbc.forecast([SceneRequest(hist, 4, 3, 2.0, 3)])[0]
-        c = dbc.forecast([SceneRequest(hist, 4, 3, 0.5, 3)])[0]
-    finally:
-        dbc.inference = saved
+    # the gain multiplies the scale, exactly as guide_gain does for ours: gain 4 at 0.5 is gain 1 at 2
+    a = dbc.with_inference(guide_gain=4.0).forecast([SceneRequest(hist, 4, 3, 0.5, 3)])[0]
+    gain_one = dbc.with_inference(guide_gain=1.0)
+    b = gain_one.forecast([SceneRequest(hist, 4, 3, 2.0, 3)])[0]
+    c = gain_one.forecast([SceneRequest(hist, 4, 3, 0.5, 3)])[0]
     np.testing.assert_array_equal(a.trajectories, b.trajectories)
     assert not np.array_equal(a.trajectories, c.trajectories)
 

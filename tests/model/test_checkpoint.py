@@ -49,8 +49,8 @@ def test_save_then_load_gives_identical_weights_and_outputs(tiny_checkpoint, tmp
     for a, b in ((first.codec, again.codec), (first.policy, again.policy)):
         sa, sb = a.state_dict(), b.state_dict()
         assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
-    fa, fb = Forecaster(first), Forecaster(again)
-    fa.ddim_steps = 4  # the same sampler as the saved bundle's
+    fa = Forecaster.load(tiny_checkpoint, sampler="ddim", steps=4)  # the same sampler as the saved bundle's
+    fb = Forecaster.load(path)
     a, b = _forecast(fa), _forecast(fb)
     np.testing.assert_array_equal(a.tokens, b.tokens)
     np.testing.assert_array_equal(a.trajectories, b.trajectories)

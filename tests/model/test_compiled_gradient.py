@@ -78,7 +78,7 @@ def test_compiled_guidance_forecasts_the_eager_tokens_without_compiling_on_a_req
 
 
 def test_the_eager_forecaster_compiles_nothing(eager_fc):
-    assert eager_fc.compile_guidance is False and eager_fc.reach._compiled_gradient is None
+    assert eager_fc.inference.compile_guidance is False and eager_fc.reach._compiled_gradient is None
 
 
 def test_compile_guidance_is_a_checked_bundle_setting(tiny_reach_checkpoint, tmp_path):

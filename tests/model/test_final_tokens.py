@@ -63,15 +63,14 @@ def test_the_last_step_draws_codes_from_the_denoisers_distribution(tiny_forecast
 
 
 def test_a_sampling_bundle_forecasts_reproducibly_and_independently_of_the_batch(tiny_checkpoint):
-    fc = Forecaster.load(tiny_checkpoint)
-    fc.inference = dataclasses.replace(fc.inference, final_tokens="sample")
+    fc = Forecaster.load(tiny_checkpoint, final_tokens="sample")
     a = SceneRequest(straight_walkers(0, 3), 6, 3, 0.0, 11)
     alone = forecast_alone_and_batched(fc, a, SceneRequest(straight_walkers(1, 5), 8, 3, 0.0, 12))
     np.testing.assert_array_equal(fc.forecast([a])[0].tokens, alone.tokens)  # same seed, same forecast
     decoded = fc.decode([h for h in a.histories for _ in range(6)], list(alone.tokens.reshape(-1, 3)))
     np.testing.assert_allclose(np.stack(decoded), alone.trajectories.reshape(-1, 12, 2))
-    fc.inference = dataclasses.replace(fc.inference, final_tokens="threshold")
-    assert not np.array_equal(fc.forecast([a])[0].tokens, alone.tokens)  # the rule is what changed
+    threshold = fc.with_inference(final_tokens="threshold")
+    assert not np.array_equal(threshold.forecast([a])[0].tokens, alone.tokens)  # the rule is what changed
 
 
 def test_a_bundle_written_before_the_key_reads_as_threshold(tiny_checkpoint, tmp_path):

@@ -82,13 +82,13 @@ def test_bundle_sampler_default_is_read_and_checked(tiny_checkpoint, tmp_path):
     from model.checkpoint import CheckpointError
 
     ddpm = Forecaster.load(tiny_checkpoint)
-    assert ddpm.ddim_steps is None
+    assert ddpm.inference.ddim_steps is None
     copy = set_inference(tiny_checkpoint, {"sampler": "ddim", "steps": 3}, None, tmp_path / "ddim")
     ddim = Forecaster.load(copy)
-    assert ddim.ddim_steps == 3 and ddim.inference.sampler == "ddim"
+    assert ddim.inference.ddim_steps == 3 and ddim.inference.sampler == "ddim"
     hist = [np.cumsum(np.full((8, 2), 0.4), 0)]
     req = SceneRequest(hist, 6, 2, 0.0, 5)
-    ddpm.ddim_steps = 3  # the attribute and the bundle's setting select the same sampler
-    np.testing.assert_array_equal(ddim.forecast([req])[0].tokens, ddpm.forecast([req])[0].tokens)
+    as_ddim = ddpm.with_inference(sampler="ddim", steps=3)  # the override and the bundle's setting agree
+    np.testing.assert_array_equal(ddim.forecast([req])[0].tokens, as_ddim.forecast([req])[0].tokens)
     with pytest.raises(CheckpointError, match="inference steps must be in"):
         set_inference(copy, {"steps": 99}, None)

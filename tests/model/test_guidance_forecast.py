@@ -1,6 +1,5 @@
 """Reachability guidance through the whole Forecaster: tiny real model, small real reachable sets."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -37,14 +36,10 @@ PAPER_PLAN = {"guide_point": "provisional", "guide_last_steps": 0, "guide_gain":
 def test_guidance_raises_feasibility_from_an_infeasible_start(fc, plan, scale):
     # A fast, abrupt start: the agent walked at 1.9 m/s, so the unguided samples (whose chunks scale
     # with the entry speed) often leave the reachable sets; guidance must pull them back in.
-    saved = fc.inference
-    fc.inference = dataclasses.replace(saved, **plan)
-    try:
-        hist = _histories(6, seed=0, speed=1.9)
-        unguided = fc.forecast([SceneRequest(hist, 16, 3, 0.0, 7)])[0]
-        guided = fc.forecast([SceneRequest(hist, 16, 3, scale, 7)])[0]
-    finally:
-        fc.inference = saved
+    fc = fc.with_inference(**plan)
+    hist = _histories(6, seed=0, speed=1.9)
+    unguided = fc.forecast([SceneRequest(hist, 16, 3, 0.0, 7)])[0]
+    guided = fc.forecast([SceneRequest(hist, 16, 3, scale, 7)])[0]
     assert unguided.feasibility.mean() < 1.0
     assert guided.feasibility.mean() > unguided.feasibility.mean()
     for i, h in enumerate(hist):  # guided trajectories are still exactly the decode of their tokens
@@ -99,7 +94,8 @@ def test_the_closed_form_guidance_gradient_is_autograds(fc, tau):
     rows, frame = fc.reach.history_rows(rows_hist), start_frames(rows_hist, fc.geo)
     bits = torch.randn(len(rows_hist), tau, fc.policy.cfg.n_bits, generator=torch.Generator().manual_seed(tau))
     with torch.inference_mode():
-        expected = fc.reach.guidance_hook(fc, rows, frame, closed_form=False)(bits, 2)
-        got = fc.reach.guidance_hook(fc, rows, frame)(bits, 2)
+        relax = {"bit_temperature": fc.inference.bit_temperature, "soft_decode": fc.inference.soft_decode}
+        expected = fc.reach.guidance_hook(fc.code_table, rows, frame, closed_form=False, **relax)(bits, 2)
+        got = fc.reach.guidance_hook(fc.code_table, rows, frame, **relax)(bits, 2)
     assert expected.abs().max() > 0
     torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5 * float(expected.abs().max()))

@@ -1,7 +1,6 @@
 """The sampling-time network (model.diffusion.inference): the hand-written fp32 forward computes the
 module's function, bf16 stays close to it, and a request's result does not depend on its batch."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -19,6 +18,7 @@ from model.diffusion.inference import (
     runnable_precision,
     transformer_forward,
 )
+from model.engines.policy import PolicyOptions
 from model.forecaster import Forecaster, SceneRequest
 from tests.model.scenes import forecast_alone_and_batched, straight_walkers
 
@@ -69,9 +69,10 @@ def test_unknown_precision_is_refused(tiny_forecaster):
 
 
 def test_bf16_forecast_does_not_depend_on_the_batch(tiny_checkpoint):
-    fc = Forecaster.load(tiny_checkpoint)
-    fc.net = InferencePolicy(fc.policy, "bf16")  # the bf16 network itself, whatever this CPU would choose
-    assert fc.net.denoiser.inp.weight.dtype == torch.bfloat16
+    plain = Forecaster.load(tiny_checkpoint)
+    net = InferencePolicy(plain.policy, "bf16")  # the bf16 network itself, whatever this CPU would choose
+    fc = plain.with_options(PolicyOptions(network=net))
+    assert net.denoiser.inp.weight.dtype == torch.bfloat16
     forecast_alone_and_batched(fc, SceneRequest(straight_walkers(0, 3), 6, 3, 0.0, 11),
                                SceneRequest(straight_walkers(1, 40), 8, 3, 0.0, 12))
 
@@ -91,17 +92,18 @@ def test_a_bf16_bundle_on_a_cpu_without_bf16_kernels_serves_the_fp32_network(tin
     req = SceneRequest(straight_walkers(2, 4), 6, 3, 0.0, 5)
     expected = fp32.forecast([req])[0]
     monkeypatch.setattr(inference, "native_bf16", lambda: False)  # the CPU probe, not the code under test
-    fc = Forecaster.load(tiny_checkpoint)
     with caplog.at_level("WARNING", logger="reachcast.model"):
-        fc.inference = dataclasses.replace(fc.inference, precision="bf16")  # as set-inference --precision bf16
-        net = fc.network()
+        fc = Forecaster.load(tiny_checkpoint, precision="bf16")  # as set-inference --precision bf16
+        net = fc.engines["policy"].network
     assert fc.precision == fc.info.precision == "fp32" and net.dtype == torch.float32
     assert any("no bf16 matrix kernels" in r.getMessage() for r in caplog.records)
     got = fc.forecast([req])[0]
     np.testing.assert_array_equal(got.tokens, expected.tokens)
     np.testing.assert_array_equal(got.trajectories, expected.trajectories)
     monkeypatch.setattr(inference, "native_bf16", lambda: True)
-    assert fc.precision == fc.info.precision == "bf16" and fc.network().dtype == torch.bfloat16
+    native = fc.with_inference()  # built again, on a CPU that has the kernels
+    assert native.precision == native.info.precision == "bf16"
+    assert native.engines["policy"].network.dtype == torch.bfloat16
 
 
 def test_bucket_rows_holds_every_row_with_at_most_a_quarter_more():

@@ -69,7 +69,7 @@ def test_context_comes_only_from_the_agents_of_the_request(data_dir, tiny_foreca
     req = instant_request(fc, at7, spec)
     assert req.contexts is None and req.histories is at7.histories  # the Forecaster builds the context
     ours = scene_features(req.histories, None, "neighbors", fc.data_cfg, fc.geo.min_step)
-    np.testing.assert_array_equal(fc._features(req).numpy(), ours.astype(np.float32))
+    np.testing.assert_array_equal(fc.features(req).numpy(), ours.astype(np.float32))
     # The recording's context (windows path) still sees ped 3 in ped 1's past; the request cannot.
     cfg = dataclasses.replace(fc.data_cfg, future_steps=FUT, min_future_steps=FUT)
     w = make_windows([read_recording(data_dir / "hotel" / "test" / "fixture.txt")], cfg)

@@ -1,6 +1,5 @@
 """The sampler's start-noise scale (InferenceConfig.noise_scale): A_K ~ N(0, s^2 I) instead of N(0, I)."""
 
-import dataclasses
 
 import numpy as np
 import pytest
@@ -11,6 +10,7 @@ from model.checkpoint import read_manifest, rewrite_bundle
 from model.cli.main import main
 from model.config import InferenceConfig
 from model.diffusion.sampler import SampleNoise
+from model.engines.policy import PolicyOptions
 from model.forecaster import Forecaster, SceneRequest
 from tests.model.scenes import RecordingNetwork, forecast_alone_and_batched, straight_walkers
 
@@ -25,20 +25,19 @@ def test_start_scale_multiplies_the_start_noise_only():
 
 
 def test_the_forecaster_starts_the_reverse_loop_from_the_scaled_noise(tiny_checkpoint):
-    fc = Forecaster.load(tiny_checkpoint)
-    fc.net = RecordingNetwork(fc.network())
+    plain = Forecaster.load(tiny_checkpoint)
+    net = RecordingNetwork(plain.engines["policy"].network)
+    fc = plain.with_options(PolicyOptions(network=net))
     req = SceneRequest(straight_walkers(0, 3), 6, 3, 0.0, 7)
     fc.forecast([req])
-    start_1 = fc.net.inputs[0][0]
-    fc.net.inputs.clear()
-    fc.inference = dataclasses.replace(fc.inference, noise_scale=1.4)
-    fc.forecast([req])
-    torch.testing.assert_close(fc.net.inputs[0][0], 1.4 * start_1)  # same seed, same draw, scaled
+    start_1 = net.inputs[0][0]
+    net.inputs.clear()
+    fc.with_inference(noise_scale=1.4).forecast([req])
+    torch.testing.assert_close(net.inputs[0][0], 1.4 * start_1)  # same seed, same draw, scaled
 
 
 def test_a_scaled_bundle_forecasts_reproducibly_and_independently_of_the_batch(tiny_checkpoint):
-    fc = Forecaster.load(tiny_checkpoint)
-    fc.inference = dataclasses.replace(fc.inference, noise_scale=1.3)
+    fc = Forecaster.load(tiny_checkpoint, noise_scale=1.3)
     a = SceneRequest(straight_walkers(2, 3), 6, 3, 0.0, 11)
     alone = forecast_alone_and_batched(fc, a, SceneRequest(straight_walkers(3, 5), 8, 3, 0.0, 12))
     np.testing.assert_array_equal(fc.forecast([a])[0].tokens, alone.tokens)

@@ -157,12 +157,10 @@ def test_forecaster_refuses_a_draw_below_num_samples(tiny_forecaster):
 
 
 def test_the_bundle_default_draw_applies_to_requests_without_one(tiny_checkpoint):
-    import dataclasses
 
     from model.forecaster import Forecaster
 
-    fc = Forecaster.load(tiny_checkpoint)  # its own copy: the inference config is changed below
-    fc.inference = dataclasses.replace(fc.inference, default_draw=30)
+    fc = Forecaster.load(tiny_checkpoint, default_draw=30)
     assert fc.info.default_draw == 30 and fc.info.selection == "k-medoids"
     implicit = fc.forecast([SceneRequest(_scene(), 4, 3, 0.0, 21)])[0]
     explicit = fc.forecast([SceneRequest(_scene(), 4, 3, 0.0, 21, draw=30)])[0]
@@ -178,7 +176,7 @@ def test_the_bundle_selection_chooses_the_representatives(tiny_reach_checkpoint)
     fc = Forecaster.load(tiny_reach_checkpoint)
     req = SceneRequest(_scene(), 4, 3, 1.0, 21, draw=40)
     drawn = fc.forecast([SceneRequest(req.histories, 40, 3, 1.0, 21)])[0]
-    fc.inference = dataclasses.replace(fc.inference, selection="greedy-ade-feasible")
+    fc = fc.with_inference(selection="greedy-ade-feasible")
     assert fc.info.selection == "greedy-ade-feasible"
     out = fc.forecast([req])[0]
     for i in range(3):

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import torch
 
-from model.baselines.forecasters import SetGeneratorForecaster
 from model.baselines.train import BaselineJob, BaselineTrainConfig, run_baseline_training
 from model.checkpoint import CheckpointError, read_manifest, rewrite_bundle
 from model.cli.main import main
@@ -20,9 +19,8 @@ from model.codec.chunking import decode_from, encode_search, start_frames
 from model.config import DataConfig, to_dict
 from model.data.synthetic import synthetic_recordings
 from model.data.windows import make_windows
-from model.forecaster import Forecaster, SceneRequest
+from model.forecaster import Forecaster, SceneRequest, load_forecaster
 from model.frames import agent_frame, to_frame
-from model.loading import load_forecaster
 from model.metrics import constant_velocity, min_ade_fde
 from model.representatives import choose, selection_method
 from model.scene import scene_features
@@ -35,7 +33,7 @@ from model.set_generator import (
     set_noise,
 )
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 TRAIN = BaselineTrainConfig(seed=0, epochs=10, batch_size=64, lr=3e-3, max_batches_per_epoch=30)
 
@@ -120,7 +118,7 @@ def test_the_config_refuses_horizons_beyond_its_steps():
 
 def test_trained_draws_cover_held_out_futures_better_than_constant_velocity(set_checkpoint):
     fc = load_forecaster(set_checkpoint)
-    assert isinstance(fc, SetGeneratorForecaster) and fc.info.kind == fc.info.generator == "set-generator"
+    assert fc.info.kind == fc.info.generator == "set-generator" and fc.info.engines == ("set-generator",)
     w = make_windows(synthetic_recordings(555, n_recordings=2), DataConfig(future_steps=12, min_future_steps=12))
     w = w.select(np.arange(0, len(w), 6))
     out = fc.forecast([SceneRequest(list(w.history), 10, 3, 0.0, 1, contexts=list(w.context[:, :8]))])[0]
@@ -200,16 +198,15 @@ def _lateral_ends(fc: Forecaster, hist: list[np.ndarray], traj: np.ndarray) -> n
 def test_the_mirror_symmetric_generator_draws_each_future_in_the_world_or_in_its_mirror(attached):
     # A generator biased to one side: every draw turns left (its last layer's bias alone sets the output).
     fc = Forecaster.load(attached)
-    last = fc.set_generator.decoder[-1]
+    last = fc.set_generators[0].decoder[-1]
     with torch.no_grad():
         last.weight.zero_()
-        last.bias.copy_(torch.tensor([0.0, 1.0] * fc.set_generator.cfg.max_steps))
+        last.bias.copy_(torch.tensor([0.0, 1.0] * fc.set_generators[0].cfg.max_steps))
     hist = _histories(3, 11)
     req = SceneRequest(hist, 40, 3, 0.0, 5)
     plain = fc.forecast([req])[0]
     assert (_lateral_ends(fc, hist, plain.trajectories) > 0.3).all()
-    fc.inference = dataclasses.replace(fc.inference, set_mirror=True)
-    sym = fc.forecast([req])[0]
+    sym = fc.with_inference(set_mirror=True).forecast([req])[0]
     side = _lateral_ends(fc, hist, sym.trajectories)
     assert (np.abs(side) > 0.3).all()
     right = side < 0
@@ -223,10 +220,8 @@ def test_the_mirror_symmetric_generator_draws_each_future_in_the_world_or_in_its
     # A request with its own contexts cannot be mirrored: it gets the plain generator's draws.
     ctx = [np.zeros((len(h), fc.data_cfg.context_dim)) for h in hist]
     with_ctx = dataclasses.replace(req, contexts=ctx)
-    fc.inference = dataclasses.replace(fc.inference, set_mirror=False)
-    off = fc.forecast([with_ctx])[0].tokens
-    fc.inference = dataclasses.replace(fc.inference, set_mirror=True)
-    np.testing.assert_array_equal(fc.forecast([with_ctx])[0].tokens, off)
+    off = fc.with_inference(set_mirror=False).forecast([with_ctx])[0].tokens
+    np.testing.assert_array_equal(fc.with_inference(set_mirror=True).forecast([with_ctx])[0].tokens, off)
 
 
 def test_set_inference_switches_the_mirror_on_and_refuses_a_non_boolean(attached, tmp_path, capsys):
@@ -399,4 +394,4 @@ def test_the_service_serves_an_attached_set_generator(attached):
 
 def test_copying_a_bundle_with_a_set_generator_keeps_it(attached, tmp_path):
     shutil.copytree(attached, tmp_path / "copy")
-    assert Forecaster.load(tmp_path / "copy").model.set_generator is not None
+    assert Forecaster.load(tmp_path / "copy").set_generators
