@@ -3,7 +3,7 @@
 Runs, one after another, on 127.0.0.1 with the same checkpoint: ``reachcast serve`` (one process, torch's
 default threads), ``reachcast serve-ray --replicas 1 --threads-per-replica 2`` and ``--replicas 2
 --threads-per-replica 1`` (a local Ray cluster of 2 CPUs). Each gets the load test's locust users
-(scripts/locustfile.py via ``service.load_testing.run_level``: scenes of 1-8 agents, 20 samples) at each ``--users``
+(scripts/locustfile.py via ``load_test.run_level``: scenes of 1-8 agents, 20 samples) at each ``--users``
 level for ``--duration`` seconds; throughput, p50, p99 and the resident memory of every process of the
 server (for Ray: driver, GCS, raylet, controller, proxy, replicas) are recorded. Writes ``<out>.md`` and
 ``<out>.json`` (default scripts/results/cluster). Each round runs the three setups in another order (the
@@ -26,11 +26,15 @@ import tempfile
 import time
 from pathlib import Path
 
-from service.cluster.testing import RayServeProcess, marked_pids, replica_pids
-from service.load_testing import machine, provenance, run_level
-from service.testing import ServeProcess, proc_status
+from load_test import run_level
+from provenance import checkpoint as provenance
+from provenance import machine
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # tests/ holds the server harness the benchmarks share with the tests
+from tests.cluster.ray_process import RayServeProcess, marked_pids, replica_pids  # noqa: E402
+from tests.serve_process import ServeProcess, proc_status  # noqa: E402
+
 DEFAULT_OUT = REPO / "scripts" / "results" / "cluster"
 SETUPS = (("plain server", None, None), ("Ray 1 replica x 2 threads", 1, 2), ("Ray 2 replicas x 1 thread", 2, 1))
 

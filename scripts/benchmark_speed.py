@@ -23,7 +23,7 @@ torch.profiler's top ops for 1 and 64 agents guided (the first and last variants
         [--threads 2] [--rounds 20] [--rounds-large 5] [--profile] [--checkpoint DIR] \
         [--json scripts/results/speed.json] [--md scripts/results/speed.md]
 
-Writes the JSON, speed.md and speed_roofline.png (model/reports/speed.py renders them; ``--report
+Writes the JSON, speed.md and speed_roofline.png (scripts/speed_report.py renders them; ``--report
 JSON`` re-renders a saved run). ``--models NAME=DIR ...`` times 64 x 20 for more checkpoints (fp32
 module path, with ``--accuracy-json`` rows ``{"model", "ade", "fde"}`` beside them). About 5 minutes
 with the defaults on the idle 2-core machine, compilation included.
@@ -43,11 +43,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from speed_report import render
 from torch.utils.flop_counter import FlopCounterMode
 
 from model.diffusion.inference import InferencePolicy, native_bf16
 from model.forecaster import DEFAULT_CHECKPOINT, Forecaster, SceneRequest
-from model.reports.speed import render
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SAMPLES, TOKENS = 20, 3

@@ -21,9 +21,7 @@ import asyncio
 import datetime
 import json
 import os
-import platform
 import shlex
-import subprocess
 import sys
 import tempfile
 import time
@@ -31,14 +29,17 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from provenance import commit, machine
 
 from clients.recording import frames as recording_frames
 from clients.recording import read_rows
 from clients.replay import replay
 from clients.stream import ReachcastStream
-from service.testing import ServeProcess, proc_status
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # tests/ holds the server harness the benchmarks share with the tests
+from tests.serve_process import ServeProcess, proc_status  # noqa: E402
+
 DEFAULT_CHECKPOINT = REPO / "model" / "weights" / "default"
 DEFAULT_OUT = REPO / "scripts" / "results" / "stream"
 MAX_N = 128
@@ -159,17 +160,6 @@ def replay_eth_ucy(server: ServeProcess, path: Path, args: argparse.Namespace) -
             "agents_per_frame": {"mean": float(np.mean(agents)), "max": int(max(agents))}, **stats.summary()}
 
 
-def machine() -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    return f"{os.cpu_count()}-core {platform.machine()} ({cpu}), Python {platform.python_version()}"
-
-
-def git_commit() -> str:
-    return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                          text=True).stdout.strip()
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--checkpoint", type=Path, default=DEFAULT_CHECKPOINT)
@@ -193,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         eth = replay_eth_ucy(server, args.eth_ucy, args) if args.eth_ucy else None
         print(json.dumps(eth), flush=True)
         server.terminate()
-    result = {"command": "python " + shlex.join(sys.argv), "machine": machine(), "commit": git_commit(),
+    result = {"command": "python " + shlex.join(sys.argv), "machine": machine(), "commit": commit(),
               "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="minutes"),
               "checkpoint_sha256": sha, "load_average_start": load0,
               "load_average_end": os.getloadavg()[0], "post_baseline": baseline, "levels": levels, "replay": eth}

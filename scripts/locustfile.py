@@ -1,4 +1,4 @@
-"""Locust load test of ``POST /v1/forecast`` (../shared/API.md, HTTP API v1): a robot asking about the people near it.
+"""Locust load test of ``POST /v1/forecast`` (docs/API.md, HTTP API v1): a robot asking about the people near it.
 
 Each request is one scene of 1 to 8 pedestrians (fewer more often, ``AGENT_COUNT_WEIGHTS``) with histories of
 ``obs_steps`` points ending at the same instant, 20 samples, the default horizon and the default guidance. Every

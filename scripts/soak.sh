@@ -65,7 +65,7 @@ import asyncio, collections, csv, json, os, random, sys, time
 
 import httpx
 
-from service.testing import proc_status, wait_ready  # the repository root is the working directory
+from tests.serve_process import proc_status, wait_ready  # the repository root is the working directory
 
 pid, url = int(sys.argv[1]), sys.argv[2]
 duration, clients, csv_path, warmup = float(sys.argv[3]), int(sys.argv[4]), sys.argv[5], float(sys.argv[6])

@@ -9,7 +9,7 @@ import pytest
 from clients.cli import main as client_main
 from clients.client import ApiError, AsyncReachcastClient, ReachcastClient
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ import pytest
 from clients.cli import main as client_main
 from clients.stream import ReachcastStream, StreamClosed, StreamError, SyncReachcastStream
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 KEY = "key"
 

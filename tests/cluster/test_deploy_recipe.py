@@ -18,7 +18,7 @@ import yaml
 
 from service.cluster.cli import add_serve_ray_parser, options_from_args
 from service.cluster.ray_runtime import PROXY_CALLBACK, PROXY_CALLBACK_VAR
-from service.testing import REPO
+from tests.serve_process import REPO
 
 MANIFEST = REPO / "deploy" / "kuberay" / "rayservice.yaml"
 SCHEMA = REPO / "deploy" / "kuberay" / "rayservice.schema.json"

@@ -3,7 +3,7 @@ tiny checkpoint, one torch thread each, behind Ray's proxy on 127.0.0.1.
 
 Cost: one cluster for the module, about 60-90 s on 2 shared cores (Ray's start ~15 s, two replicas loading
 and warming up, the fault test's restart). Skipped, saying why, when Ray is not installed. The cluster is
-always stopped at the end, by SIGTERM and then by PID (``service.cluster.testing``).
+always stopped at the end, by SIGTERM and then by PID (``tests.cluster.ray_process``).
 """
 
 from __future__ import annotations
@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 pytest.importorskip("ray", reason="the [cluster] extra (Ray Serve) is not installed")
-from service.cluster.testing import RayServeProcess, replica_pids, wait_for  # noqa: E402
+from tests.cluster.ray_process import RayServeProcess, replica_pids, wait_for  # noqa: E402
 
 pytestmark = pytest.mark.cluster
 KEY = "cluster-test-key"

@@ -17,11 +17,11 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.testing import REPO, free_port, port_answers
+from tests.serve_process import REPO, free_port, port_answers
 
 pytest.importorskip("ray", reason="the [cluster] extra (Ray Serve) is not installed")
 from service.cluster.ray_runtime import local_cluster_env  # noqa: E402
-from service.cluster.testing import MARKER_VAR, RayServeProcess, marked_pids  # noqa: E402
+from tests.cluster.ray_process import MARKER_VAR, RayServeProcess, marked_pids  # noqa: E402
 
 pytestmark = pytest.mark.cluster
 

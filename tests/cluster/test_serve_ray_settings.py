@@ -12,7 +12,7 @@ import pytest
 
 from service.cluster.options import ClusterOptions
 from service.cluster.ray_runtime import RayMissing, require_ray
-from service.testing import REPO, free_port
+from tests.serve_process import REPO, free_port
 
 
 def serve_ray(*args, module="service.cli", timeout=120):

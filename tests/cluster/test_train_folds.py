@@ -18,8 +18,8 @@ from safetensors.numpy import load_file
 
 from model.data.splits import SPLITS
 from model.data.synthetic import synthetic_recordings, write_recording
-from service.cluster.testing import MARKER_VAR, marked_pids
-from service.testing import REPO
+from tests.cluster.ray_process import MARKER_VAR, marked_pids
+from tests.serve_process import REPO
 
 SCRIPT = REPO / "scripts" / "train_folds.py"
 TINY = ["--codec-epochs", "1", "--policy-epochs", "1", "--max-batches", "2", "--batch-size", "32",

@@ -7,7 +7,7 @@ import pytest
 from clients.client import ReachcastClient
 from clients.grpc_client import GrpcClient
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 MAX_AGENTS, MAX_SAMPLES, MAX_BODY = 4, 8, 20_000
 MAX_WAIT_MS = 100.0  # a batch of several requests waits this long for more (a lone request never waits)

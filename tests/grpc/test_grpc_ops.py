@@ -20,7 +20,7 @@ from clients.proto import reachcast_pb2 as pb
 from clients.proto import reachcast_pb2_grpc as pb_grpc
 from service.grpc_server import SERVICE_NAME
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 KEY = "k-123"
 RETRY_AFTER_S = 2

@@ -13,8 +13,8 @@ import pytest
 
 from clients.grpc_client import GrpcApiError, GrpcClient
 from service.settings import Settings
-from service.testing import LiveServer
 from tests.grpc.test_grpc_stream import HELLO, GrpcSession, frames
+from tests.live_server import LiveServer
 
 CLIENT_TIMEOUT_S = 1.5
 CLOSED_WITHIN_S = CLIENT_TIMEOUT_S + 2.0

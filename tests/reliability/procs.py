@@ -1,4 +1,4 @@
-"""The reliability tests' server process: ``service.testing.ServeProcess`` with one torch thread per server (the
+"""The reliability tests' server process: ``tests.serve_process.ServeProcess`` with one torch thread per server (the
 tests share two cores). Nothing here runs at import.
 """
 
@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service.testing import READY_TIMEOUT_S, free_port, port_answers, proc_status
-from service.testing import ServeProcess as _ServeProcess
+from tests.serve_process import READY_TIMEOUT_S, free_port, port_answers, proc_status
+from tests.serve_process import ServeProcess as _ServeProcess
 
 REPO = Path(__file__).resolve().parents[2]
 __all__ = ["READY_TIMEOUT_S", "REPO", "ServeProcess", "free_port", "port_answers", "proc_status"]

@@ -16,7 +16,7 @@ import pytest
 
 from clients.grpc_client import forecast_message
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 from tests.reliability.procs import metric
 
 ABANDONED = 60  # the reproduction: 60 requests of 64 agents x 64 samples, each given up after 50 ms

@@ -18,7 +18,7 @@ import pytest
 
 import service.deps
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 from tests.reliability.procs import ServeProcess
 
 KEY = "rk-" + secrets.token_hex(16)  # random per run, so a hit in the logs cannot be a coincidence

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 EXAMPLES = int(os.environ.get("REACHCAST_FUZZ_EXAMPLES", "120"))
 CI = settings(max_examples=EXAMPLES, deadline=None, derandomize="REACHCAST_FUZZ_EXAMPLES" not in os.environ,

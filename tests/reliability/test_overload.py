@@ -16,7 +16,7 @@ import httpx
 import pytest
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 MAX_QUEUE = 4
 BURST = 12 * MAX_QUEUE  # concurrent requests, all sent at once

@@ -15,7 +15,7 @@ import httpx
 import pytest
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 from tests.reliability.procs import metric
 
 CLIENT_TIMEOUT_S = 1.5

@@ -6,7 +6,7 @@ import httpx
 import pytest
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 PROBLEM = "application/problem+json"
 MAX_AGENTS, MAX_SAMPLES, MAX_DRAW, MAX_BODY = 4, 8, 16, 20_000

@@ -10,7 +10,7 @@ import pytest
 
 from service.cli import main as serve_main
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 PROBLEM = "application/problem+json"
 

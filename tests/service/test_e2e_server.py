@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 PROBLEM = "application/problem+json"
 

@@ -78,10 +78,11 @@ def test_the_import_finder_sees_every_kind_of_import(tmp_path):
             "clients.model.forecaster"} <= found
 
 
-def test_the_app_never_imports_the_test_harness():
-    for path in (REPO / "service").rglob("*.py"):
-        if path.name != "testing.py":
-            assert "service.testing" not in imported_modules(path), path.relative_to(REPO)
+def test_the_package_never_imports_the_tests_or_the_scripts():
+    for room in ("model", "service", "clients"):
+        for path in (REPO / room).rglob("*.py"):
+            bad = {m for m in imported_modules(path) if m.split(".")[0] in ("tests", "scripts")}
+            assert not bad, f"{path.relative_to(REPO)} imports {bad}"
 
 
 def test_model_info_response_is_made_from_the_dataclass():

@@ -11,7 +11,7 @@ import pytest
 
 from clients.grpc_client import GrpcClient
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 HISTORY = [[0.4 * i, 0.1 * i] for i in range(8)]
 

@@ -1,11 +1,11 @@
-"""service.testing.SchemaCheck, which checks every live test server's JSON responses, catches mismatches."""
+"""tests.live_server.SchemaCheck, which checks every live test server's JSON responses, catches mismatches."""
 
 from fastapi import FastAPI
 from fastapi.responses import JSONResponse
 from fastapi.testclient import TestClient
 from pydantic import BaseModel
 
-from service.testing import SchemaCheck
+from tests.live_server import SchemaCheck
 
 
 class Out(BaseModel):

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 pytest.importorskip("schemathesis")
 EXAMPLES_PER_OPERATION = 25  # 7 operations: at most 175 generated cases

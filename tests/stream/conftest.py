@@ -11,7 +11,7 @@ import pytest
 from websockets.sync.client import connect
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 
 MAX_AGENTS = 16
 MAX_BODY = 200_000

@@ -88,7 +88,7 @@ def test_a_closed_socket_drops_its_queued_tick_uncomputed(tiny_checkpoint):
     # A lone request runs at once, so hold the model thread with a solo job: the tick then waits in the
     # batcher's queue long enough to see the socket close first.
     from service.settings import Settings
-    from service.testing import LiveServer
+    from tests.live_server import LiveServer
     from tests.stream.test_stream_protocol import metric
 
     with LiveServer(Settings(checkpoint=str(tiny_checkpoint), warmup=False)) as live:

@@ -12,7 +12,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from service.settings import Settings
-from service.testing import LiveServer
+from tests.live_server import LiveServer
 from tests.stream.conftest import MAX_AGENTS, MAX_BODY, frame, open_stream, recv, send, ws_url
 
 KEY = "stream-secret"

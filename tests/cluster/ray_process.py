@@ -18,7 +18,7 @@ from pathlib import Path
 
 import httpx
 
-from service.testing import REPO, free_port
+from tests.serve_process import REPO, free_port
 
 MARKER_VAR = "REACHCAST_TEST_CLUSTER"
 READY_TIMEOUT_S = 240.0  # Ray's start plus each replica's torch import, load and warm-up, on 2 busy cores

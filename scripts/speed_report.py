@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-# Issue 14's in-process targets (guided, the bundle's sampler).
+# The in-process speed targets the project set itself (guided, the bundle's sampler).
 TARGETS = {"afps_64": 2000.0, "latency_1_ms": 5.0, "guided_ratio": 1.3, "bf16_peak_pct_64": 30.0}
 
 
@@ -149,7 +149,7 @@ def render(res: dict, md: Path) -> None:
              f"{m['commit']}; checkpoint `{m['checkpoint']}` (sha256 {res['checkpoint_sha256'][:12]}). Run time "
              f"{m['seconds']} s. The bundle samples with {res['default_sampler']}.", "", shared, "",
              "In-process `Forecaster.forecast`, one request per call, 20 samples, 3 tokens (12 steps). Variants: "
-             "`module` = the nn.Modules in fp32 (the forward before issue 14); `fp32` / `bf16` = "
+             "`module` = the nn.Modules in fp32 (the forward before the hand-written inference); `fp32` / `bf16` = "
              "model/diffusion/inference.py at that precision (eager fp32 runs the modules' own "
              "forward, the faster in fp32; bf16 and the compiled variants the hand-written one); `+compile` = "
              "torch.compile (inductor, dynamic shapes, freezing), compiled before timing ("
@@ -163,7 +163,7 @@ def render(res: dict, md: Path) -> None:
              "", "## Matmul peaks (same run)", "", "| dtype | shape | GFLOP/s |", "|---|---|---:|",
              *[f"| {r['dtype']} | {r['shape']} | {r['gflops']:.0f} |" for r in res["matmul"]], "",
              f"Best: bf16 {pk['bfloat16']:.0f} GFLOP/s, fp32 {pk['float32']:.0f} GFLOP/s "
-             f"({pk['bfloat16'] / pk['float32']:.1f}x).", "", "## Targets (issue 14, guided, the bundle's sampler)", "",
+             f"({pk['bfloat16'] / pk['float32']:.1f}x).", "", "## Targets (guided, the bundle's sampler)", "",
              *targets(res), "", "## Workloads", "", *workload_table(res), "",
              "## Guided / unguided and speed-ups (p50 ratios, same run)", "", *ratio_table(res)]
     if roofline(res, fig):

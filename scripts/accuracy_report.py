@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from provenance import commit
 
 from model.evaluate import EvalSpec, forecast_instants, scene_instants
-from model.reports.provenance import commit
 
 EXAMPLES_PER_SCENE = 2  # example windows per scene in the figure
 EXAMPLE_POOL = 40  # examples: the windows with the largest true displacement in the first this many instants
@@ -91,7 +91,7 @@ def _summarise(per_seed: list[dict] | None) -> dict | None:
 
 # -- markdown ---------------------------------------------------------------------------------------------
 # Published best-of-20 per scene (eth, hotel, univ, zara1, zara2) and average, leak-free as far as known
-# (DESIGN §5), for the comparison beside ours.
+# (quoted from their papers), for the comparison beside ours.
 PUBLISHED = {
     "MoFlow": ("0.40/0.57", "0.11/0.17", "0.23/0.39", "0.15/0.26", "0.12/0.22", "0.20/0.32"),
     "SingularTrajectory": ("0.35/0.42", "0.13/0.19", "0.25/0.44", "0.19/0.32", "0.15/0.25", "0.21/0.32"),
