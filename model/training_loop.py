@@ -21,7 +21,7 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
-from model.diffusion.history import random_truncation
+from model.data.truncation import random_truncation
 
 
 @dataclass(frozen=True)

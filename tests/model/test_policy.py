@@ -6,8 +6,9 @@ import torch
 from model.codec.chunking import decode_tokens
 from model.config import DataConfig
 from model.data.synthetic import synthetic_recordings
+from model.data.truncation import truncate_features
 from model.data.windows import make_windows
-from model.diffusion.history import feature_dim, history_features, truncate_features
+from model.diffusion.history import feature_dim, history_features
 from model.forecaster import SceneRequest
 from model.metrics import min_ade_fde
 

@@ -7,12 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from model.diffusion.selection import ValSet, val_min_ade
 
 from model.config import DataConfig, TrainConfig
 from model.data.augment import augment_recordings, transform_recording
 from model.data.synthetic import synthetic_recordings
 from model.data.windows import make_windows
-from model.diffusion.selection import ValSet, val_min_ade
 from model.diffusion.train import policy_split, train_policy
 from model.instants import instants, request_windows
 from model.scene import neighbor_context, scene_features
@@ -173,7 +173,7 @@ def test_learning_rate_schedule():
 
 def test_history_dropout_is_the_share_of_truncated_training_histories_and_the_cli_sets_it(tmp_path, capsys):
     from model.cli.main import build_parser, train_job
-    from model.diffusion.history import random_truncation
+    from model.data.truncation import random_truncation
 
     feats = np.ones((20000, 8, 13))
     obs, min_history = 8, 2
