@@ -1,1 +1,2 @@
-"""Data: the ETH/UCY reader, splits, windows, social context and a synthetic generator."""
+"""Data: the ETH/UCY reader and layout, readers of other formats, splits, windows, social context and a synthetic
+generator."""

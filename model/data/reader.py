@@ -71,7 +71,8 @@ def _parse_text(path: Path) -> np.ndarray:
     return np.asarray(rows, dtype=np.float64)
 
 
-def _frame_step(frames: np.ndarray) -> float:
+def frame_step_of(frames: np.ndarray) -> float:
+    """The most common positive difference between the distinct frame numbers ``(N,)`` (1 for a single frame)."""
     diffs = np.diff(np.unique(frames))
     if diffs.size == 0:
         return 1.0
@@ -89,7 +90,7 @@ def _split_runs(steps: np.ndarray, positions: np.ndarray, ped: float) -> list[Tr
 
 def rows_to_recording(rows: np.ndarray, name: str) -> Recording:
     """Group rows ``(N, 4)`` into per-pedestrian tracks of consecutive steps."""
-    step = _frame_step(rows[:, 0])
+    step = frame_step_of(rows[:, 0])
     steps_float = np.rint((rows[:, 0] - rows[:, 0].min()) / step)
     if not np.isfinite(steps_float).all() or steps_float.max() > 2 ** 40:
         raise DataFormatError(f"{name}: frame numbers span more than 2**40 steps of {step:g} (not a recording)")
