@@ -145,10 +145,11 @@ class TrainConfig:
     augment_scale: float = 1.0  # those copies' positions (so speeds) scaled log-uniformly in [1/s, s] (1: off)
     history_noise_m: float = 0.0  # std (m) of i.i.d. noise on the observed points the policy sees, fresh each epoch
     train_context: str = "recording"  # policy context: "recording" (every track) or "request" (as the service)
-    select_by: str = "val_loss"  # policy epoch kept: "val_loss" or "val_min_ade" (minADE@K on val windows)
-    select_samples: int = 20  # K of that minADE@K
-    select_windows: int = 500  # val windows it samples, evenly spaced (0: all)
-    patience: int = 0  # stop after this many epochs without a better selection metric (0: never)
+    # The policy's epoch kept: lowest "val_loss" or "val_min_ade" (minADE@K of samples on val windows).
+    epoch_metric: str = "val_loss"
+    epoch_metric_samples: int = 20  # K of that minADE@K
+    epoch_metric_windows: int = 500  # val windows it samples, evenly spaced (0: all)
+    patience: int = 0  # stop after this many epochs without a better epoch metric (0: never)
     ema_decay: float = 0.0  # EMA of the policy weights, validated and saved instead of the last step (0: off)
     lr_schedule: str = "cosine"  # "cosine" or "constant", per epoch, after the warm-up
     lr_warmup_epochs: int = 0  # linear warm-up of the policy's learning rate
@@ -167,7 +168,13 @@ TRACK_FEATURES = 5  # per neighbour of a "tracks" context: offset (2), relative 
 # did (frozen here, not today's default): a manifest without such a key reads as that value.
 DATA_ADDED_KEYS: dict[str, Any] = {"context_kind": "sectors", "context_neighbors": 4}
 TRAIN_CONTEXTS = ("recording", "request")
-SELECT_BY = ("val_loss", "val_min_ade")
+EPOCH_METRICS = ("val_loss", "val_min_ade")
+# TrainConfig keys renamed after bundles were written with the old names: a manifest's train config with an old
+# name reads as the new one (model.train.read_train_config).
+TRAIN_RENAMED_KEYS = {"select_by": "epoch_metric", "select_samples": "epoch_metric_samples",
+                      "select_windows": "epoch_metric_windows"}
+# TrainConfig keys added after bundles were written without them, and the value that is what those bundles did.
+TRAIN_ADDED_KEYS: dict[str, Any] = {"augment_scale": 1.0, "history_noise_m": 0.0}
 LR_SCHEDULES = ("cosine", "constant")
 
 
@@ -264,11 +271,13 @@ def _choice(name: str, value: Any, choices: tuple[str, ...]) -> str | None:
 
 def _train_problems(c: TrainConfig):
     """Every field's problem, as one message each."""
-    checks = [_choice("train_context", c.train_context, TRAIN_CONTEXTS), _choice("select_by", c.select_by, SELECT_BY),
+    checks = [_choice("train_context", c.train_context, TRAIN_CONTEXTS),
+              _choice("epoch_metric", c.epoch_metric, EPOCH_METRICS),
               _choice("lr_schedule", c.lr_schedule, LR_SCHEDULES)]
     for name, low in (("seed", 0), ("batch_size", 1), ("codec_epochs", 0), ("policy_epochs", 1),
                       ("max_batches_per_epoch", 0), ("encode_beam", 1), ("val_stride", 1), ("augment_copies", 0),
-                      ("select_samples", 1), ("select_windows", 0), ("patience", 0), ("lr_warmup_epochs", 0)):
+                      ("epoch_metric_samples", 1), ("epoch_metric_windows", 0), ("patience", 0),
+                      ("lr_warmup_epochs", 0)):
         value = getattr(c, name)
         if not _is_int(value) or value < low:
             checks.append(f"{name} must be an integer >= {low}, got {value!r}")

@@ -17,7 +17,17 @@ from model.checkpoint import read_manifest, software_version
 from model.codec.chunking import ChunkGeometry
 from model.codec.haq import HAQCodec
 from model.codec.train import roundtrip, train_codec
-from model.config import CodecConfig, DataConfig, InferenceConfig, PolicyConfig, TrainConfig, from_dict, to_dict
+from model.config import (
+    TRAIN_ADDED_KEYS,
+    TRAIN_RENAMED_KEYS,
+    CodecConfig,
+    DataConfig,
+    InferenceConfig,
+    PolicyConfig,
+    TrainConfig,
+    from_dict,
+    to_dict,
+)
 from model.data.augment import augment_recordings, jitter_recordings
 from model.data.reader import Recording
 from model.data.splits import load_split, split_files
@@ -95,9 +105,17 @@ def fold_policy_windows(fold_dir: Path, data_dir: Path, scene: str) -> tuple[Loa
     """
     fold = load_model(fold_dir)
     job = TrainJob(out=fold_dir, data_dir=data_dir, scene=scene, data=fold.data_cfg,
-                   train=from_dict(TrainConfig, fold.manifest["train_config"]))
+                   train=read_train_config(fold.manifest["train_config"]))
     _, _, train, val, _ = job_windows(job)
     return fold, train, val
+
+
+def read_train_config(data: dict) -> TrainConfig:
+    """The ``TrainConfig`` of a manifest's ``train_config`` of any version: a renamed key reads as its new name, a
+    key added since as what those bundles did (``TRAIN_RENAMED_KEYS``, ``TRAIN_ADDED_KEYS``); ValueError if bad."""
+    if not isinstance(data, dict):
+        raise ValueError(f"train_config must be a JSON object, got {type(data).__name__}")
+    return from_dict(TrainConfig, {**TRAIN_ADDED_KEYS, **{TRAIN_RENAMED_KEYS.get(k, k): v for k, v in data.items()}})
 
 
 def policy_windows(recordings: list[Recording], dc: DataConfig, train_context: str) -> Windows:

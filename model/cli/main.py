@@ -61,15 +61,15 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_inference_args(p)
-    _add_recipe(p, tc)
+    _add_training_options(p, tc)
     p.set_defaults(func=run_train)
 
 
-def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
-    """The TrainConfig recipe options (defaults: the old recipe); all are recorded in the manifest."""
-    from model.config import LR_SCHEDULES, SELECT_BY, TRAIN_CONTEXTS
+def _add_training_options(p: argparse.ArgumentParser, tc) -> None:
+    """The TrainConfig options of the data, the weights and the epoch kept; all are recorded in the manifest."""
+    from model.config import EPOCH_METRICS, LR_SCHEDULES, TRAIN_CONTEXTS
 
-    g = p.add_argument_group("recipe")
+    g = p.add_argument_group("training options")
     g.add_argument("--augment-copies", type=int, default=tc.augment_copies,
                    help="extra copies of every training recording, randomly rotated (and mirrored)")
     g.add_argument("--augment-reflect", type=float, default=tc.augment_reflect,
@@ -81,7 +81,8 @@ def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
                    "(its own and its neighbours', drawn afresh each epoch; the futures stay true; 0: off)")
     g.add_argument("--train-context", choices=TRAIN_CONTEXTS, default=tc.train_context,
                    help="policy context from every track of the recording, or as the service computes it")
-    g.add_argument("--select-by", choices=SELECT_BY, default=tc.select_by,
+    g.add_argument("--epoch-metric", "--select-by", dest="epoch_metric", choices=EPOCH_METRICS,
+                   default=tc.epoch_metric,
                    help="policy epoch kept: lowest val denoising loss, or lowest val minADE@20")
     g.add_argument("--patience", type=int, default=tc.patience,
                    help="early stop after this many epochs without a better one (0: never)")
@@ -94,8 +95,8 @@ def _add_recipe(p: argparse.ArgumentParser, tc) -> None:
                    help="AdamW's decoupled weight decay, codec and policy (a regulariser for folds that over-fit)")
 
 
-RECIPE_FIELDS = ("augment_copies", "augment_reflect", "augment_scale", "history_noise_m", "train_context", "select_by",
-                 "patience", "ema_decay", "lr_schedule", "lr_warmup_epochs", "weight_decay")
+TRAINING_OPTION_FIELDS = ("augment_copies", "augment_reflect", "augment_scale", "history_noise_m", "train_context",
+                          "epoch_metric", "patience", "ema_decay", "lr_schedule", "lr_warmup_epochs", "weight_decay")
 
 
 def _share(text: str) -> float:
@@ -164,7 +165,7 @@ def train_job(args: argparse.Namespace):
         train=TrainConfig(seed=args.seed, batch_size=args.batch_size, codec_epochs=args.codec_epochs,
                           policy_epochs=args.policy_epochs, max_batches_per_epoch=args.max_batches,
                           encode_beam=args.beam, val_stride=args.val_stride,
-                          **{k: getattr(args, k) for k in RECIPE_FIELDS}),
+                          **{k: getattr(args, k) for k in TRAINING_OPTION_FIELDS}),
         inference_changes=_inference_changes(args, dc), stage=args.stage,
         synthetic_recordings=args.synthetic_recordings, progress=not args.quiet, build=build_step(args, args.out))
 

@@ -1,7 +1,7 @@
 """Stage 2: train the action diffusion policy on tokens of the true futures (closed-loop encoding).
 
 The loop is ``model.training_loop.fit``, shared with the baselines; here: the policy's targets, its plan
-from ``TrainConfig`` and its validation metrics (minADE@K of samples when selecting by them).
+from ``TrainConfig`` and its validation metrics (minADE@K of samples when they choose the epoch).
 """
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ import numpy as np
 import torch
 
 from model.codec.chunking import ChunkGeometry, encode_search
-from model.config import DataConfig, PolicyConfig, TrainConfig
+from model.config import EPOCH_METRICS, DataConfig, PolicyConfig, TrainConfig
 from model.data.windows import Windows
 from model.diffusion.bits import int2bit
+from model.diffusion.epoch_choice import ValSet, val_min_ade
 from model.diffusion.history import window_features
 from model.diffusion.policy import ActionPolicy
-from model.diffusion.selection import SELECT_BY, ValSet, val_min_ade
 from model.training_loop import FitPlan, Split, fit, validation_loss
 
 NOISE_STREAM = 13  # the history noise's own random stream, next to the seed
@@ -47,36 +47,37 @@ def policy_plan(tc: TrainConfig) -> FitPlan:
     """The policy's training plan from its ``TrainConfig``."""
     return FitPlan(tc.policy_epochs, tc.policy_lr, tc.weight_decay, tc.batch_size, tc.max_batches_per_epoch, tc.seed,
                    ema_decay=tc.ema_decay, lr_schedule=tc.lr_schedule, lr_warmup_epochs=tc.lr_warmup_epochs,
-                   select_by=tc.select_by, patience=tc.patience)
+                   select_by=tc.epoch_metric, patience=tc.patience)
 
 
 def _validate(model: ActionPolicy, val: Split, val_set: ValSet | None, table: np.ndarray, geo: ChunkGeometry,
               tc: TrainConfig) -> dict:
-    """This epoch's validation metrics: the denoising loss, and minADE/minFDE@K when selecting by them."""
+    """This epoch's validation metrics: the denoising loss, and minADE/minFDE@K when they choose the epoch."""
     out = {"val_loss": validation_loss(model, val, tc.seed)}
     if val_set is not None:
-        out["val_min_ade"], out["val_min_fde"] = val_min_ade(model, val_set, table, geo, tc.select_samples, tc.seed)
+        ade, fde = val_min_ade(model, val_set, table, geo, tc.epoch_metric_samples, tc.seed)
+        out["val_min_ade"], out["val_min_fde"] = ade, fde
     return out
 
 
 def train_policy(pc: PolicyConfig, dc: DataConfig, train: Windows, val: Windows, table: np.ndarray,
                  geo: ChunkGeometry, tc: TrainConfig, beam: int = 1, progress: bool = True,
                  noisy_train: Callable[[np.random.Generator], Windows] | None = None) -> tuple[ActionPolicy, dict]:
-    """Train a policy; keep the epoch with the best ``tc.select_by`` on val (of the EMA weights when on).
+    """Train a policy; keep the epoch with the best ``tc.epoch_metric`` on val (of the EMA weights when on).
 
     Stops early after ``tc.patience`` epochs without improvement (0: never). ``noisy_train(rng)`` draws
     ``train`` with noisy histories (``model.train.noisy_history_windows``), a fresh draw each epoch; it is
     required when ``tc.history_noise_m`` > 0 and must be None otherwise. Validation stays clean.
     """
-    if tc.select_by not in SELECT_BY:
-        raise ValueError(f"select_by must be one of {SELECT_BY}, got {tc.select_by!r}")
+    if tc.epoch_metric not in EPOCH_METRICS:
+        raise ValueError(f"epoch_metric must be one of {EPOCH_METRICS}, got {tc.epoch_metric!r}")
     if (tc.history_noise_m > 0) != (noisy_train is not None):
         raise ValueError(f"history_noise_m {tc.history_noise_m} needs noisy training windows, and only it does")
     torch.manual_seed(tc.seed)  # before the policy is built: the seed fixes its initial weights too
     tr, va = policy_split(train, dc, table, geo, pc, beam), policy_split(val, dc, table, geo, pc, beam)
     val_set = None
-    if tc.select_by == "val_min_ade":
-        val_set = ValSet.build(va.feats, val.history, val.future, val.future_len, 12, tc.select_windows)
+    if tc.epoch_metric == "val_min_ade":
+        val_set = ValSet.build(va.feats, val.history, val.future, val.future_len, 12, tc.epoch_metric_windows)
     policy = ActionPolicy(pc)
     policy.normalizer.fit(torch.as_tensor(tr.feats, dtype=torch.float32))  # the clean features' statistics
     refresh = None

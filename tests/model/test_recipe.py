@@ -1,4 +1,4 @@
-"""Training recipe options (TrainConfig): augmentation, the service's context, EMA, epoch selection, LR."""
+"""Training options (TrainConfig): augmentation, the service's context, EMA, the epoch metric, the learning rate."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
-from model.diffusion.selection import ValSet, val_min_ade
 
 from model.config import DataConfig, TrainConfig
 from model.data.augment import augment_recordings, transform_recording
 from model.data.synthetic import synthetic_recordings
 from model.data.windows import make_windows
+from model.diffusion.epoch_choice import ValSet, val_min_ade
 from model.diffusion.train import policy_split, train_policy
 from model.instants import instants, request_windows
 from model.scene import neighbor_context, scene_features
@@ -148,17 +148,16 @@ def test_ema_weights_are_what_is_kept(small):
     assert any(not torch.equal(ema[n], w2[n]) for n in w2)
 
 
-def test_selection_by_val_min_ade_keeps_the_best_epoch_and_stops_early(small):
+def test_the_epoch_metric_val_min_ade_keeps_the_best_epoch_and_stops_early(small):
     w, val, table, geo, pc = small
-    policy, m = _train(small, policy_epochs=5, select_by="val_min_ade", select_windows=40, select_samples=4,
-                       policy_lr=3e-2)
+    by_ade = {"epoch_metric": "val_min_ade", "epoch_metric_windows": 40, "epoch_metric_samples": 4}
+    policy, m = _train(small, policy_epochs=5, policy_lr=3e-2, **by_ade)
     scores = [e["val_min_ade"] for e in m["epochs"]]
     assert m["best_epoch"] == int(np.argmin(scores)) and m["val_min_ade"] == min(scores)
     v_feats = policy_split(val, DC, table, geo, pc, 1).feats
     vs = ValSet.build(v_feats, val.history, val.future, val.future_len, 12, 40)
     assert val_min_ade(policy, vs, table, geo, 4, 3)[0] == pytest.approx(min(scores), abs=1e-9)
-    _, stopped = _train(small, policy_epochs=6, select_by="val_min_ade", select_windows=40, select_samples=4,
-                        patience=1, policy_lr=3e-2)
+    _, stopped = _train(small, policy_epochs=6, patience=1, policy_lr=3e-2, **by_ade)
     runs = stopped["epochs_run"]
     assert runs == 6 or runs == stopped["best_epoch"] + 2  # one stale epoch, then the stop
 
@@ -190,3 +189,27 @@ def test_history_dropout_is_the_share_of_truncated_training_histories_and_the_cl
     with pytest.raises(SystemExit) as exit_info:
         build_parser().parse_args(["train", "--out", str(tmp_path / "b"), "--history-dropout", "1.5"])
     assert exit_info.value.code == 2 and "must be in [0, 1]" in capsys.readouterr().err
+
+
+def test_an_old_train_config_reads_with_its_renamed_and_added_keys():
+    from model.config import to_dict
+    from model.train import read_train_config
+
+    new = TrainConfig(epoch_metric="val_min_ade", epoch_metric_samples=10, epoch_metric_windows=50)
+    # as bundles wrote it before the epoch metric was named so, and before augment_scale and history_noise_m
+    renamed = {"epoch_metric": "select_by", "epoch_metric_samples": "select_samples",
+               "epoch_metric_windows": "select_windows"}
+    old = {renamed.get(k, k): v for k, v in to_dict(new).items() if k not in ("augment_scale", "history_noise_m")}
+    assert read_train_config(old) == new and read_train_config(to_dict(new)) == new
+    with pytest.raises(ValueError, match="unknown config keys"):
+        read_train_config(dict(old, select_epochs=3))
+
+
+def test_the_train_command_takes_the_epoch_metric_and_its_old_flag(tmp_path):
+    from model.cli.main import build_parser, train_job
+
+    for flag in ("--epoch-metric", "--select-by"):
+        argv = ["train", "--out", str(tmp_path / "b"), flag, "val_min_ade"]
+        args = build_parser().parse_args(argv)
+        args.argv = argv
+        assert train_job(args).train.epoch_metric == "val_min_ade"

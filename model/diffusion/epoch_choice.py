@@ -1,12 +1,12 @@
-"""Picking the policy's epoch on the validation split (``model.training_loop.fit`` keeps it).
+"""The metric that chooses the policy's epoch on the validation split (``model.training_loop.fit`` keeps the best).
 
-The denoising loss on fixed noise is cheap but only loosely tied to what a caller gets; minADE@K of
-sampled forecasts on the validation windows is the benchmark's own metric (never the test split).
+``TrainConfig.epoch_metric``: the denoising loss on fixed noise is cheap but only loosely tied to what a caller
+gets; minADE@K of sampled forecasts on the validation windows is the benchmark's own metric (never the test split).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -16,8 +16,6 @@ from model.diffusion.bits import bit2int
 from model.diffusion.policy import ActionPolicy
 from model.diffusion.sampler import SampleNoise, reverse_sample
 from model.metrics import min_ade_fde
-
-SELECT_BY = ("val_loss", "val_min_ade")
 
 
 @dataclass(frozen=True)
@@ -40,32 +38,21 @@ class ValSet:
 
 @torch.no_grad()
 def val_draws(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: ChunkGeometry, num_samples: int,
-              seed: int, ddim_steps: int | None = None, noise_scale: float = 1.0,
-              shaper: torch.nn.Module | None = None) -> np.ndarray:
-    """Unguided draws ``(N, num_samples, T, 2)`` (world frame) for ``val``'s windows, on fixed noise.
-
-    The sampler: DDPM over all steps (None), or DDIM with ``ddim_steps``, from start noise of std ``noise_scale``,
-    moved by ``shaper(encodings (B, d), start noise (B, tau, n_bits))`` when one is given.
-    """
+              seed: int) -> np.ndarray:
+    """Unguided DDPM draws ``(N, num_samples, T, 2)`` (world frame) for ``val``'s windows, on fixed noise."""
     policy.eval()
     n, steps = len(val.future), val.future.shape[1]
     tau = steps // geo.chunk_steps
     gen = torch.Generator().manual_seed(seed)
     cond = policy.encode_history(torch.as_tensor(val.feats, dtype=torch.float32))
     noise = SampleNoise.draw(gen, n * num_samples, tau, policy.cfg.n_bits, policy.cfg.diffusion_steps)
-    cond = cond.repeat_interleave(num_samples, 0)
-    noise = noise.with_start_scale(noise_scale)
-    if shaper is not None:
-        noise = replace(noise, init=shaper(cond, noise.init))
-    bits = reverse_sample(policy, cond, noise, ddim_steps=ddim_steps)
+    bits = reverse_sample(policy, cond.repeat_interleave(num_samples, 0), noise)
     tokens = bit2int(bits).numpy()
     traj = decode_tokens(np.repeat(val.history, num_samples, 0), tokens, table, geo)
     return traj.reshape(n, num_samples, steps, 2)
 
 
 def val_min_ade(policy: ActionPolicy, val: ValSet, table: np.ndarray, geo: ChunkGeometry, num_samples: int,
-                seed: int, ddim_steps: int | None = None, noise_scale: float = 1.0,
-                shaper: torch.nn.Module | None = None) -> tuple[float, float]:
+                seed: int) -> tuple[float, float]:
     """minADE@K and minFDE@K (m) of ``val_draws`` on ``val`` (comparable across epochs: fixed noise)."""
-    return min_ade_fde(val_draws(policy, val, table, geo, num_samples, seed, ddim_steps, noise_scale, shaper),
-                       val.future)
+    return min_ade_fde(val_draws(policy, val, table, geo, num_samples, seed), val.future)
