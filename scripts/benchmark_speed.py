@@ -1,32 +1,19 @@
-"""In-process latency, throughput and FLOP efficiency of ``model.forecaster.Forecaster``, per network variant.
+"""In-process speed of the Forecaster against a peer forecaster on the same machine, in the same run.
 
-Variants (``--variants``), all timed in the same process, round-robin within each workload so that
-they see the same machine load (the ratios between them are the result on a shared machine):
-``module`` (sampling through the nn.Modules in fp32: the network before issue 14), ``fp32`` (the
-hand-written inference forward, model.diffusion.inference), ``bf16`` (its weights cast once to
-bfloat16, AMX matmuls) and ``bf16+compile`` / ``fp32+compile`` (torch.compile, inductor CPU, compiled
-before timing). Further modifiers, for before/after timings: ``+autograd`` (guidance's gradient by
-autograd instead of by hand; without it every variant, ``module`` too, guides by hand) and ``+unpacked``
-(bf16 weights not packed for oneDNN): ``bf16+autograd+unpacked`` is the bf16 path before both. ``+cguide``
-runs the BRS lookup of guidance's by-hand gradient through torch.compile (the bundle setting
-``compile_guidance``), compiled before timing. Workloads: 1, 8, 64 and 256 agents x 20
-samples, 3 tokens, guided (the checkpoint's ``default_guidance_scale``) and unguided, with the bundle's
-sampler (``--samplers`` for others).
-Histories are synthetic walkers (8 points, seeded). After a warm-up, ``--rounds`` timed calls
-(``--rounds-large`` above 8 agents) give p50/p99 latency and agent-forecasts/s (agents / p50).
-FLOPs per forecast are counted once per workload (``FlopCounterMode``, matmul-like ops, guidance
-backward included, on the eager fp32 variant: the same products at every precision); achieved = FLOPs
-/ p50, against the bf16 and fp32 matmul peaks measured in the same run. ``--profile`` adds
-torch.profiler's top ops for 1 and 64 agents guided (the first and last variants).
+For each kind of request (the default request, ``guidance_scale`` 1, and ``draw`` 200) at 1, 8 and 64 agents
+x 20 samples, 3 tokens, on seeded synthetic walkers: the p50 latency of ``Forecaster.forecast`` and, taking
+turns with it at least twice, the peer's own timing of the same scene sizes (Trajectron++, run as a separate
+process by its ``peer.py time``). The result is the ratio, measured in one run: an absolute time holds only on
+the machine and at the hour it was taken. ``--baseline-src DIR`` also times another source tree of this
+project (for example a worktree of the previous commit), in its own process, in the same alternation.
 
-    python scripts/benchmark_speed.py [--variants module fp32 bf16 bf16+compile] [--agents 1 8 64 256] \
-        [--threads 2] [--rounds 20] [--rounds-large 5] [--profile] [--checkpoint DIR] \
-        [--json scripts/results/speed.json] [--md scripts/results/speed.md]
+    python scripts/benchmark_speed.py --peer ../shared/peers/trajectronpp [--agents 1 8 64] [--rounds 10]
+        [--threads 2] [--checkpoint DIR] [--baseline-src DIR] [--out-dir scripts/results/speed]
 
-Writes the JSON, speed.md and speed_roofline.png (scripts/speed_report.py renders them; ``--report
-JSON`` re-renders a saved run). ``--models NAME=DIR ...`` times 64 x 20 for more checkpoints (fp32
-module path, with ``--accuracy-json`` rows ``{"model", "ade", "fde"}`` beside them). About 5 minutes
-with the defaults on the idle 2-core machine, compilation included.
+It refuses to run when the 1-minute load average is above 1.5 (the machine is not idle; ``--force`` runs and
+records it). Writes speed.json and speed.md: the ratios, the machine, its load, the fp32 matmul peak measured
+in the same run, the share of it each request achieves, and torch.profiler's top ops of the 64-agent default
+request.
 """
 
 from __future__ import annotations
@@ -38,47 +25,20 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from speed_report import render
 from torch.utils.flop_counter import FlopCounterMode
 
-from model.diffusion.inference import InferencePolicy, native_bf16
-from model.forecaster import DEFAULT_CHECKPOINT, Forecaster, SceneRequest
-
-RESULTS = Path(__file__).resolve().parent / "results"
 SAMPLES, TOKENS = 20, 3
-MATMUL_SHAPES = {"square 2048": (2048, 2048, 2048), "denoiser FFN (5120,128)@(128,512)": (5120, 128, 512),
-                 "denoiser FFN (5120,512)@(512,128)": (5120, 512, 128)}
+KINDS = {"default": {}, "guided": {"guidance_scale": 1.0}, "draw200": {"draw": 200}}
+DRAW_AGENTS = (1, 8)  # draw 200 is timed where the acceptance compares it (8 agents) and at one
 
 
-
-def machine() -> str:
-    """The machine the numbers come from, detected: CPU model (lscpu), usable cores, memory, torch version."""
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.TimeoutExpired):
-        lscpu = ""
-    info = dict(line.split(":", 1) for line in lscpu.splitlines() if ":" in line)
-    cpu = info.get("Model name", "").strip() or platform.processor() or platform.machine()
-    flags = info.get("Flags", "").split()
-    amx = " with AMX" if "amx_tile" in flags else ""
-    if not native_bf16():  # bf16 variants then time torch's reference path, and bundles serve fp32
-        amx += f" (torch CPU capability {torch.backends.cpu.get_cpu_capability()}, no bf16 matrix kernels)"
-    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{cpu}{amx}, {len(os.sched_getaffinity(0))} cores, {memory:.0f} GiB, torch {torch.__version__}"
-
-def git_commit(path: Path) -> str:
-    def git(*a: str) -> str:
-        return subprocess.run(["git", "-C", str(path), *a], capture_output=True, text=True).stdout.strip()
-    dirty = git("status", "--porcelain", "--untracked-files=no", "model")
-    return git("rev-parse", "--short", "HEAD") + ("+dirty(model/)" if dirty else "")
-
-
-def walkers(n: int, dt: float, seed: int = 0) -> list[np.ndarray]:
+def walkers(n: int, dt: float = 0.4, seed: int = 0) -> list[np.ndarray]:
     """n synthetic 8-point histories: 0.5-1.5 m/s, random heading, slow turns, 2 cm noise, ~4 m^2 per agent."""
     rng = np.random.default_rng(seed)
     side = 2.0 * np.sqrt(n)
@@ -91,117 +51,93 @@ def walkers(n: int, dt: float, seed: int = 0) -> list[np.ndarray]:
     return out
 
 
-def build_variants(fc: Forecaster, names: list[str]) -> tuple[dict, dict]:
-    """The sampling network of each variant, and its build (compile) seconds."""
-    nets, build_s = {}, {}
-    for name in names:
-        t0 = time.perf_counter()
-        base, *extra = name.split("+")
-        if base == "module":
-            nets[name] = fc.policy  # the nn.Modules themselves: the forward before issue 14
-        else:
-            nets[name] = InferencePolicy(fc.policy, base, compile="compile" in extra, pack="unpacked" not in extra)
-            nets[name].warm_up(fc.policy.cfg.max_tokens)
-        if "cguide" in extra:  # compile guidance's lookup gradient now (one graph), not while timing
-            fc.reach.compiled_gradient()
-        build_s[name] = time.perf_counter() - t0
-        print(f"variant {name}: ready in {build_s[name]:.1f} s", flush=True)
-    return nets, build_s
+def _request(kind: str, agents: int, seed: int, default_scale: float):
+    from model.forecaster import SceneRequest
+
+    opts = {"guidance_scale": default_scale, **KINDS[kind]}
+    return SceneRequest(walkers(agents), SAMPLES, TOKENS, opts["guidance_scale"], seed, draw=opts.get("draw", 0))
 
 
-def matmul_peaks(reps: int = 5) -> list[dict]:
-    """bf16 and fp32 matmul GFLOP/s (best of ``reps`` after a warm-up) for the reference shapes."""
-    rows = []
-    for dtype in (torch.bfloat16, torch.float32):
-        for name, (m, k, n) in MATMUL_SHAPES.items():
-            slow = dtype == torch.bfloat16 and not native_bf16()  # torch's reference path: ~1 GFLOP/s
-            if slow and m * k * n > 1e9:
-                continue  # minutes for 2048^3; the denoiser's shapes tell the same
-            a, b = torch.randn(m, k, dtype=dtype), torch.randn(k, n, dtype=dtype)
-            work = 4e9 if dtype == torch.bfloat16 else 1e9  # FLOPs per timed rep: ~2 ms at either peak
-            inner = 1 if slow else max(1, int(work / (2 * m * k * n)))
-            ts = []
-            for r in range(reps + 1):
-                t0 = time.perf_counter()
-                for _ in range(inner):
-                    torch.mm(a, b)
-                if r:
-                    ts.append((time.perf_counter() - t0) / inner)
-                if slow and r >= 1:
-                    break  # one timed rep of the slow path
-            rows.append({"dtype": str(dtype).removeprefix("torch."), "shape": name, "m": m, "k": k, "n": n,
-                         "gflops": 2 * m * k * n / min(ts) / 1e9})
-    return rows
+def workloads(agents: list[int]) -> list[tuple[str, int]]:
+    return [(k, a) for k in KINDS for a in agents if k != "draw200" or a in DRAW_AGENTS]
 
 
-def count_flops(fc: Forecaster, req: SceneRequest) -> int:
-    # The fused inference path of nn.TransformerEncoderLayer (eager fp32) is invisible to FlopCounterMode;
-    # count on the unfused path, which computes the same products.
-    fastpath = torch.backends.mha.get_fastpath_enabled()
-    torch.backends.mha.set_fastpath_enabled(False)
-    try:
-        with FlopCounterMode(display=False) as counter:
+def time_ours(checkpoint: str | None, agents: list[int], rounds: int) -> dict[str, float]:
+    """p50 milliseconds of each workload ("kind/agents"), with this process's model package."""
+    from model.forecaster import Forecaster
+
+    fc = Forecaster.load(checkpoint)
+    scale = fc.info.default_guidance_scale
+    out = {}
+    for kind, n in workloads(agents):
+        for seed in range(2):  # warm-up
+            fc.forecast([_request(kind, n, seed, scale)])
+        ts = []
+        for seed in range(rounds if n <= 8 else max(2, rounds // 3)):
+            req = _request(kind, n, 100 + seed, scale)
+            t0 = time.perf_counter()
             fc.forecast([req])
+            ts.append((time.perf_counter() - t0) * 1000)
+        out[f"{kind}/{n}"] = float(np.median(ts))
+    return out
+
+
+def time_in_process(src: Path, checkpoint: str | None, agents: list[int], rounds: int, threads: int) -> dict:
+    """``time_ours`` in a fresh process whose ``model`` package comes from the source tree ``src``."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "ours.json"
+        cmd = [sys.executable, __file__, "--ours-only", str(out), "--threads", str(threads), "--rounds", str(rounds),
+               "--agents", *map(str, agents)] + (["--checkpoint", checkpoint] if checkpoint else [])
+        env = dict(os.environ, PYTHONPATH=str(src))
+        subprocess.run(cmd, check=True, env=env, cwd=src)
+        return json.loads(out.read_text())
+
+
+def time_peer(peer: Path, agents: list[int], threads: int) -> dict[str, float]:
+    """The peer's own median milliseconds per scene of N agents x 20 samples (``peer.py time``)."""
+    python = subprocess.run(["bash", str(peer / "setup.sh")], check=True, capture_output=True, text=True).stdout
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "peer.json"
+        subprocess.run([python.strip(), str(peer / "peer.py"), "time", "--threads", str(threads), "--agents",
+                        *map(str, agents), "--json", str(out)], check=True, stdout=subprocess.DEVNULL)
+        return {str(r["agents"]): float(r["ms"]) for r in json.loads(out.read_text())["rows"]}
+
+
+def fp32_peak_gflops(reps: int = 5) -> float:
+    """The best fp32 matmul rate of this machine now (square 2048 and the denoiser's FFN shapes)."""
+    best = 0.0
+    for m, k, n in ((2048, 2048, 2048), (5120, 128, 512), (5120, 512, 128)):
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            torch.mm(a, b)
+            best = max(best, 2 * m * k * n / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def gflop_per_call(checkpoint: str | None, agents: list[int]) -> dict[str, float]:
+    """FLOPs of each workload (matmul-like ops, FlopCounterMode, on the unfused attention path)."""
+    from model.forecaster import Forecaster
+
+    fc = Forecaster.load(checkpoint)
+    out = {}
+    fastpath = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)  # the fused path is invisible to the counter
+    try:
+        for kind, n in workloads(agents):
+            with FlopCounterMode(display=False) as counter:
+                fc.forecast([_request(kind, n, 0, fc.info.default_guidance_scale)])
+            out[f"{kind}/{n}"] = counter.get_total_flops() / 1e9
     finally:
         torch.backends.mha.set_fastpath_enabled(fastpath)
-    return int(counter.get_total_flops())
+    return out
 
 
-def use_variant(fc: Forecaster, name: str, net) -> None:
-    """Sample with this variant's network, and with autograd's guidance gradient where its name says so."""
-    fc.net = net
-    fc.closed_form_guidance = "autograd" not in name.split("+")
-    fc.compile_guidance = "cguide" in name.split("+")
+def top_ops(checkpoint: str | None, agents: int, calls: int = 3) -> str:
+    from model.forecaster import Forecaster
 
-
-def time_workload(fc: Forecaster, nets: dict, agents: int, scale: float,
-                  rounds: int) -> dict[str, tuple[list[float], list[float]]]:
-    """Wall and process-CPU milliseconds of ``rounds`` calls per variant, the variants taking turns (seed = round).
-
-    With one thread the CPU time is the work itself, whatever else the machine runs (wall time on a shared
-    machine includes the time the process waited for a core).
-    """
-    hist = walkers(agents, fc.info.dt)
-    times: dict[str, tuple[list[float], list[float]]] = {v: ([], []) for v in nets}
-    warmup = 2 if agents <= 8 else 1
-    for r in range(warmup + rounds):
-        for name, net in nets.items():
-            use_variant(fc, name, net)
-            t0, c0 = time.perf_counter(), time.process_time()
-            fc.forecast([SceneRequest(hist, SAMPLES, TOKENS, scale, r)])
-            if r >= warmup:
-                times[name][0].append((time.perf_counter() - t0) * 1000)
-                times[name][1].append((time.process_time() - c0) * 1000)
-    return times
-
-
-def run_workloads(fc: Forecaster, nets: dict, args, scale: float) -> list[dict]:
-    rows = []
-    fp32 = InferencePolicy(fc.policy, "fp32")
-    for sampler in args.samplers:
-        fc.ddim_steps = None if sampler == "ddpm" else int(sampler.removeprefix("ddim"))
-        for agents in args.agents:
-            rounds = args.rounds if agents <= 8 else min(args.rounds, args.rounds_large)
-            for guided in (True, False):
-                s = scale if guided else 0.0
-                use_variant(fc, "fp32", fp32)
-                flops = count_flops(fc, SceneRequest(walkers(agents, fc.info.dt), SAMPLES, TOKENS, s, 0))
-                for name, (ts, cpu) in time_workload(fc, nets, agents, s, rounds).items():
-                    p50 = float(np.percentile(ts, 50))
-                    rows.append({"variant": name, "agents": agents, "guided": guided, "scale": s, "sampler": sampler,
-                                 "rounds": rounds, "p50_ms": p50, "p99_ms": float(np.percentile(ts, 99)),
-                                 "min_ms": min(ts), "cpu_p50_ms": float(np.percentile(cpu, 50)),
-                                 "agent_forecasts_per_s": agents / (p50 / 1000), "gflop_per_forecast": flops / 1e9,
-                                 "achieved_gflops": flops / 1e9 / (p50 / 1000), "times_ms": ts, "cpu_ms": cpu})
-                    print(f"{name:14s} {sampler:6s} {agents:4d} agents {'guided  ' if guided else 'unguided'} "
-                          f"p50 {p50:8.1f} ms (cpu {rows[-1]['cpu_p50_ms']:8.1f})  "
-                          f"{agents / (p50 / 1000):7.0f} agent-fc/s", flush=True)
-    return rows
-
-
-def profile_table(fc: Forecaster, name: str, net, agents: int, scale: float, calls: int) -> str:
-    use_variant(fc, name, net)
-    req = SceneRequest(walkers(agents, fc.info.dt), SAMPLES, TOKENS, scale, 0)
+    fc = Forecaster.load(checkpoint)
+    req = _request("default", agents, 0, fc.info.default_guidance_scale)
     fc.forecast([req])
     t0 = time.perf_counter()
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
@@ -210,104 +146,104 @@ def profile_table(fc: Forecaster, name: str, net, agents: int, scale: float, cal
     wall = (time.perf_counter() - t0) * 1000 / calls
     ops = prof.key_averages()
     self_ms = sum(e.self_cpu_time_total for e in ops) / 1000 / calls
-    title = (f"wall {wall:.1f} ms per call (profiled, {calls} calls); torch ops' self CPU {self_ms:.1f} ms per call; "
-             f"the rest ({wall - self_ms:.1f} ms) is Python and numpy outside torch ops, and profiler overhead")
-    return title + "\n" + ops.table(sort_by="self_cpu_time_total", row_limit=15)
+    return (f"default request, {agents} agents x {SAMPLES}: wall {wall:.1f} ms per call (profiled); torch ops' self "
+            f"CPU {self_ms:.1f} ms; the rest is Python and numpy outside torch ops\n"
+            + ops.table(sort_by="self_cpu_time_total", row_limit=12))
 
 
-def extra_models(specs: list[str], rounds: int, accuracy: dict) -> list[dict]:
-    out = []
-    for spec in specs:
-        name, _, path = spec.partition("=")
-        fc = Forecaster.load(path)
-        pc = fc.policy.cfg
-        row = {"model": name, "path": path, **accuracy.get(name, {}), "denoiser": pc.denoiser, "d_model": pc.d_model,
-               "policy_params": sum(p.numel() for p in fc.policy.parameters())}
-        for guided in (False, True):
-            scale = fc.info.default_guidance_scale if guided else 0.0
-            if guided and not scale > 0:
-                continue
-            ts = time_workload(fc, {"module": fc.policy}, 64, scale, rounds)["module"][0]
-            p50 = float(np.percentile(ts, 50))
-            row["guided" if guided else "unguided"] = {"p50_ms": p50, "agent_forecasts_per_s": 64 / (p50 / 1000)}
-        out.append(row)
-    return out
-
-
-def cpu_busy_share(seconds: float = 3.0) -> float:
-    """Share of all cores' time spent busy over the next ``seconds`` (from /proc/stat), before we start."""
-    def read() -> tuple[int, int]:
-        fields = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
-        return sum(fields), fields[3] + fields[4]  # total, idle + iowait
-
+def machine() -> str:
     try:
-        total0, idle0 = read()
-        time.sleep(seconds)
-        total1, idle1 = read()
-    except (OSError, ValueError, IndexError):
-        return float("nan")
-    return 1.0 - (idle1 - idle0) / max(total1 - total0, 1)
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.TimeoutExpired):
+        lscpu = ""
+    info = dict(line.split(":", 1) for line in lscpu.splitlines() if ":" in line)
+    cpu = info.get("Model name", "").strip() or platform.processor()
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2 ** 30
+    return (f"{cpu}, {len(os.sched_getaffinity(0))} cores, {memory:.0f} GiB, torch {torch.__version__} "
+            f"(CPU capability {torch.backends.cpu.get_cpu_capability()})")
 
 
-def benchmark(args) -> dict:
-    fc = Forecaster.load(args.checkpoint)
-    scale = fc.info.default_guidance_scale
-    default_sampler = f"ddim{fc.ddim_steps}" if fc.ddim_steps else "ddpm"
-    args.samplers = args.samplers or [default_sampler]
-    nets, build_s = build_variants(fc, args.variants)
-    res = {"matmul": matmul_peaks(), "default_sampler": default_sampler, "build_s": build_s,
-           "checkpoint_sha256": fc.info.checkpoint_sha256, "variants": args.variants}
-    res["workloads"] = run_workloads(fc, nets, args, scale)
-    fc.ddim_steps = None if default_sampler == "ddpm" else int(default_sampler.removeprefix("ddim"))
-    res["profiles"] = {}
-    if args.profile and scale > 0:
-        for name in dict.fromkeys([args.variants[0], args.variants[-1]]):
-            for agents, calls in ((1, 10), (64, 2)):
-                key = f"{name}: {agents} agent(s) x {SAMPLES} guided, {default_sampler}"
-                res["profiles"][key] = profile_table(fc, name, nets[name], agents, scale, calls)
-    accuracy = {}
-    if args.accuracy_json:
-        rows = json.loads(Path(args.accuracy_json).read_text())
-        rows = rows.get("rows", rows) if isinstance(rows, dict) else rows
-        accuracy = {r["model"]: {"ade": r.get("ade"), "fde": r.get("fde")} for r in rows}
-    res["models"] = extra_models(args.models, min(args.rounds, args.rounds_large), accuracy)
-    return res
+def render(res: dict) -> str:
+    meta, peer = res["meta"], res["peer_ms"]
+    lines = ["# Speed against Trajectron++, in-process, same machine, same run", "",
+             f"Command: `{meta['command']}`. Machine: {meta['machine']}. Date: {meta['date']} (commit "
+             f"{meta['commit']}). Threads: {meta['threads']}. Load average at start {meta['load_start']}, at end "
+             f"{meta['load_end']}. fp32 matmul peak measured in this run: {res['peak_gflops']:.0f} GFLOP/s.", "",
+             "p50 ms per call, the median over the alternating repetitions; ratio = peer ms / ours ms "
+             "(above 1: ours is faster). Achieved: GFLOP per call / p50, as a share of the fp32 peak.", "",
+             "| request | agents x 20 | Trajectron++ ms | ours ms | ours / peer speed | achieved |"
+             + (" before (baseline tree) ms | before / now |" if res.get("baseline_ms") else ""),
+             "|---|---|---|---|---|---|" + ("---|---|" if res.get("baseline_ms") else "")]
+    for key, ms in res["ours_ms"].items():
+        kind, n = key.split("/")
+        p = peer.get(n)
+        share = res["gflop"][key] / (ms / 1000) / res["peak_gflops"]
+        row = f"| {kind} | {n} | {p:.1f} | {ms:.1f} | {p / ms:.2f}x | {share:.1%} |"
+        if res.get("baseline_ms"):
+            b = res["baseline_ms"][key]
+            row += f" {b:.1f} | {b / ms:.2f}x |"
+        lines.append(row)
+    draw8, default8 = res["ours_ms"].get("draw200/8"), res["ours_ms"].get("default/8")
+    if draw8 and default8:
+        lines += ["", f"`draw` 200 at 8 agents takes {draw8 / default8:.2f}x the default request at 8 agents."]
+    lines += ["", "Each repetition (peer first, then ours):", ""]
+    for i, rep in enumerate(res["repetitions"]):
+        lines.append(f"- {i + 1}: peer {rep['peer']}; ours {rep['ours']}")
+    lines += ["", "## Top ops", "", "```", res["profile"], "```", ""]
+    return "\n".join(lines)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--checkpoint", help="checkpoint directory (default: the shipped one)")
-    p.add_argument("--variants", nargs="+", default=["module", "fp32", "bf16", "bf16+compile"])
-    p.add_argument("--samplers", nargs="*", help="ddpm and/or ddimN (default: the bundle's own)")
+    p.add_argument("--peer", type=Path, help="the peer's folder (its setup.sh and peer.py)")
+    p.add_argument("--checkpoint", help="our checkpoint (default: the shipped one)")
+    p.add_argument("--baseline-src", type=Path, help="another source tree of this project to time alike")
+    p.add_argument("--agents", type=int, nargs="+", default=[1, 8, 64])
+    p.add_argument("--rounds", type=int, default=10, help="timed calls per workload (a third above 8 agents)")
+    p.add_argument("--repetitions", type=int, default=2, help="turns of peer and ours (at least 2)")
     p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--rounds", type=int, default=20, help="timed calls per variant for <= 8 agents")
-    p.add_argument("--rounds-large", type=int, default=5, help="timed calls per variant above 8 agents")
-    p.add_argument("--agents", type=int, nargs="+", default=[1, 8, 64, 256])
-    p.add_argument("--profile", action="store_true", help="torch.profiler top ops, 1 and 64 agents guided")
-    p.add_argument("--models", nargs="*", default=[], metavar="NAME=DIR", help="extra checkpoints, 64 agents")
-    p.add_argument("--accuracy-json", help='rows {"model": NAME, "ade": .., "fde": ..} for --models')
-    p.add_argument("--json", default=str(RESULTS / "speed.json"))
-    p.add_argument("--md", default=str(RESULTS / "speed.md"))
-    p.add_argument("--report", metavar="JSON", help="only re-render speed.md and the figure from a saved JSON")
+    p.add_argument("--force", action="store_true", help="run even when the machine is not idle (recorded)")
+    p.add_argument("--out-dir", type=Path, default=Path(__file__).resolve().parent / "results" / "speed")
+    p.add_argument("--ours-only", metavar="JSON", help=argparse.SUPPRESS)  # the child process of --baseline-src
     args = p.parse_args()
-    if args.report:
-        return render(json.loads(Path(args.report).read_text()), Path(args.md))
     torch.set_num_threads(args.threads)
-    busy_before = cpu_busy_share()
-    load_start, t0 = os.getloadavg(), time.time()
-    res = benchmark(args)
-    src = Path(__file__).resolve().parents[1]
-    res["meta"] = {"command": "python scripts/benchmark_speed.py " + " ".join(sys.argv[1:]), "machine": machine(),
-                   "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
-                   "threads": torch.get_num_threads(), "date": datetime.datetime.now(datetime.UTC).isoformat(
-                       timespec="minutes"), "busy_before": round(busy_before, 3),
-                   "load_start": [round(x, 2) for x in load_start], "load_end": [round(x, 2) for x in os.getloadavg()],
-                   "seconds": round(time.time() - t0), "commit": git_commit(src),
-                   "checkpoint": args.checkpoint or str(DEFAULT_CHECKPOINT)}
-    Path(args.json).write_text(json.dumps(res, indent=2) + "\n")
-    render(res, Path(args.md))
-    print(f"load {res['meta']['load_start']} -> {res['meta']['load_end']}; {res['meta']['seconds']} s; "
-          f"json {args.json}, md {args.md}")
+    if args.ours_only:
+        Path(args.ours_only).write_text(json.dumps(time_ours(args.checkpoint, args.agents, args.rounds)))
+        return
+    if args.peer is None or not (args.peer / "peer.py").is_file():
+        sys.exit(f"--peer must name the peer's folder (with peer.py); got {args.peer}")
+    load = os.getloadavg()
+    if load[0] > 1.5 and not args.force:
+        sys.exit(f"the machine is busy (load average {load[0]:.2f} > 1.5): timings would measure the other jobs; "
+                 "run it on an idle machine, or pass --force to record a busy run")
+    here = Path(__file__).resolve().parents[1]
+    reps = []
+    for _ in range(max(2, args.repetitions)):
+        rep = {"peer": time_peer(args.peer, args.agents, args.threads),
+               "ours": time_in_process(here, args.checkpoint, args.agents, args.rounds, args.threads)}
+        if args.baseline_src:
+            rep["baseline"] = time_in_process(args.baseline_src, args.checkpoint, args.agents, args.rounds,
+                                              args.threads)
+        reps.append(rep)
+        print(json.dumps(rep), flush=True)
+
+    def median(who: str) -> dict[str, float]:
+        return {k: float(np.median([r[who][k] for r in reps])) for k in reps[0][who]}
+
+    commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    res = {"peer_ms": median("peer"), "ours_ms": median("ours"), "repetitions": reps,
+           "baseline_ms": median("baseline") if args.baseline_src else None,
+           "peak_gflops": fp32_peak_gflops(), "gflop": gflop_per_call(args.checkpoint, args.agents),
+           "profile": top_ops(args.checkpoint, max(args.agents)),
+           "meta": {"command": "python scripts/benchmark_speed.py " + " ".join(sys.argv[1:]), "machine": machine(),
+                    "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="minutes"), "commit": commit,
+                    "threads": args.threads, "load_start": [round(x, 2) for x in load],
+                    "load_end": [round(x, 2) for x in os.getloadavg()]}}
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    (args.out_dir / "speed.json").write_text(json.dumps(res, indent=1) + "\n")
+    (args.out_dir / "speed.md").write_text(render(res))
+    print(render(res))
 
 
 if __name__ == "__main__":
