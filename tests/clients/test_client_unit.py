@@ -76,8 +76,8 @@ def test_help_shows_every_default(capsys):
     with pytest.raises(SystemExit):
         main(["forecast", "--help"])
     text = " ".join(capsys.readouterr().out.split())  # argparse wraps lines
-    for option in ("--url", "--out", "--api-key", "--num-samples", "--num-tokens", "--guidance-scale", "--seed",
-                   "--frame-dt", "--timeout"):
+    for option in ("--url", "--out", "--api-key", "--num-samples", "--num-tokens", "--guidance-scale", "--engine",
+                   "--seed", "--frame-dt", "--timeout"):
         after = text.split(option, 2)[-1]  # the option's own help, after its name in the usage line
         assert "(default:" in after.split(" --", 1)[0], option
     assert "http://127.0.0.1:8000" in text

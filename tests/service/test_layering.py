@@ -62,7 +62,7 @@ def test_clients_never_import_service_or_model():
         assert not bad, f"{path.relative_to(REPO)} imports {bad}"
 
 
-def test_the_import_finder_sees_every_kind_of_import(tmp_path):
+def test_the_import_finder_sees_every_kind_of_import():
     source = (
         "import os.path\n"
         "def late():\n"
