@@ -13,7 +13,7 @@ from fastapi import Depends, FastAPI
 
 from service.demo import router as demo_router
 from service.deps import bearer_auth
-from service.docs_offline import install_docs
+from service.docs_pages import DocsPolicyMiddleware, docs_app
 from service.errors import install_handlers
 from service.metrics import Metrics, MetricsMiddleware
 from service.middleware import BodyLimitMiddleware, DisconnectMiddleware
@@ -83,9 +83,8 @@ def create_app(settings: Settings | None = None, *, grpc_port: int | None = None
     metrics = Metrics()
     svc = ModelService(settings, metrics)
     auth = [Depends(bearer_auth(settings.api_key))] if settings.api_key else []
-    app = FastAPI(title="reachcast", version=API_VERSION, lifespan=_lifespan(svc, grpc_host, grpc_port),
-                  docs_url=None, redoc_url=None,  # /docs: service.docs_offline; no /redoc (CDN only)
-                  description="Human-trajectory forecasting: HAQ tokens, diffusion, reachability guidance.")
+    app = docs_app(title="reachcast", version=API_VERSION, lifespan=_lifespan(svc, grpc_host, grpc_port),
+                   description="Human-trajectory forecasting: HAQ tokens, diffusion, reachability guidance.")
     app.state.service = svc
     app.state.grpc_port = None
     app.state.grpc_frontend = None
@@ -93,10 +92,10 @@ def create_app(settings: Settings | None = None, *, grpc_port: int | None = None
     app.include_router(v1, dependencies=auth)
     app.include_router(stream_router)  # checks its key itself: in the header or in hello
     app.include_router(demo_router)  # open, like /docs: the page asks for the key when the service has one
-    install_docs(app)
     app.state.streams = StreamHub(svc)
     install_handlers(app)
     app.add_middleware(DisconnectMiddleware)  # innermost: it watches the channel once the body is read
+    app.add_middleware(DocsPolicyMiddleware)  # /docs and /redoc load nothing from elsewhere
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     # Added last, so it runs first: oversized or slow bodies never reach routing or parsing.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes,

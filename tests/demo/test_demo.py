@@ -1,4 +1,4 @@
-"""GET /demo and /docs: self-contained pages, and the demo working in a real headless Chromium.
+"""GET /demo: a self-contained page, and the demo working in a real headless Chromium (/docs: test_docs).
 
 The browser test saves its screenshot under the test's tmp folder, or where REACHCAST_DEMO_PNG says:
 ``REACHCAST_DEMO_PNG=scripts/results/demo.png REACHCAST_DEMO_CHECKPOINT=model/weights/default
@@ -10,26 +10,12 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import time
 from pathlib import Path
 
 import httpx
-import pytest
 
-from service.settings import Settings
-from service.testing import LiveServer
-from tests.demo.browser import Browser, find_chromium
-
-EXTERNAL = re.compile(r"""(?:src|href)\s*=\s*["']?(?:https?:)?//|@import|url\(\s*["']?(?:https?:)?//""", re.I)
-
-
-@pytest.fixture(scope="module")
-def live(tiny_checkpoint):
-    # REACHCAST_DEMO_CHECKPOINT (say, model/weights/default) makes the README's picture show a real model.
-    checkpoint = os.environ.get("REACHCAST_DEMO_CHECKPOINT") or str(tiny_checkpoint)
-    with LiveServer(Settings(checkpoint=checkpoint, max_wait_ms=5)) as server:
-        yield server
+from tests.demo.browser import EXTERNAL, Browser, needs_chromium
 
 
 def test_demo_page_is_self_contained(live):
@@ -39,22 +25,11 @@ def test_demo_page_is_self_contained(live):
     assert not EXTERNAL.search(r.text), EXTERNAL.search(r.text)
 
 
-def test_docs_load_only_local_assets(live):
-    r = httpx.get(live.url + "/docs", timeout=30)
-    assert r.status_code == 200
-    assert not EXTERNAL.search(r.text), EXTERNAL.search(r.text)
-    assets = re.findall(r"""(?:src|href)=["'](/[^"']+)["']""", r.text)
-    assert any(a.endswith(".js") for a in assets) and any(a.endswith(".css") for a in assets)
-    for asset in assets:
-        assert httpx.get(live.url + asset, timeout=30).status_code == 200, asset
-
-
 def page_state(browser):
     return json.loads(browser.evaluate("JSON.stringify(document.body.dataset)") or "{}")
 
 
-@pytest.mark.skipif(find_chromium() is None,
-                    reason="Chromium is not installed (apt-get install chromium; .ci/run installs it)")
+@needs_chromium
 def test_demo_streams_and_draws_in_chromium(live, tmp_path):
     shot = Path(os.environ.get("REACHCAST_DEMO_PNG") or tmp_path / "demo.png")
     with Browser.launch(tmp_path / "profile") as browser:
