@@ -21,8 +21,6 @@ from model.evaluate import EvalSpec, forecast_instants, scene_instants
 
 EXAMPLES_PER_SCENE = 2  # example windows per scene in the figure
 EXAMPLE_POOL = 40  # examples: the windows with the largest true displacement in the first this many instants
-# whose windows give CV / CV-S (every model row has the same windows; the first present is taken)
-PRIORITY = ("ours", "ours_ddim", "new_ddim", "ours_ng", "plainvq", "mlp", "dbc", "dbc_g", "ar")
 
 
 @dataclass
@@ -42,9 +40,9 @@ class Report:
         return None if any(c is None for c in cells) else cells
 
     def source(self, scene: str, steps: int) -> list[dict] | None:
-        """The model cells whose windows carry the CV / CV-S numbers for (scene, steps)."""
-        ranked = sorted(self.model_rows, key=lambda r: PRIORITY.index(r.key) if r.key in PRIORITY else 99)
-        return next((c for r in ranked if (c := self.cells(r, scene, steps)) is not None), None)
+        """The model cells whose windows carry the CV / CV-S numbers for (scene, steps): the first row's that ran
+        (every model row scores the same windows)."""
+        return next((c for r in self.model_rows if (c := self.cells(r, scene, steps)) is not None), None)
 
     def per_seed(self, row, scene: str, steps: int) -> list[dict] | None:
         """windows, ade, fde, mm, feas, ms (and the ADE-vs-horizon curve) of one row on one scene, per seed."""
@@ -54,9 +52,9 @@ class Report:
             return None
         return [{"windows": c["windows"], "ade": c[prefix + "ade"], "fde": c[prefix + "fde"],
                  "mm": c[prefix + "multimodality"],
-                 "feas": c[prefix + "feasibility"] if prefix else c["sample_feasibility"],
+                 "feas": _number(c[prefix + "feasibility"] if prefix else c["sample_feasibility"]),
                  "ms": c.get("ms_per_agent", float("nan")) if not prefix else float("nan"),
-                 "curve": c.get(prefix + "ade_by_horizon"), "gt_feas": c["gt_feasibility"]} for c in cells]
+                 "curve": c.get(prefix + "ade_by_horizon"), "gt_feas": _number(c["gt_feasibility"])} for c in cells]
 
     def values(self, row, scene: str, steps: int) -> dict | None:
         """Means over the base seeds, plus ``ade_sd`` / ``fde_sd`` (their standard deviation), or None."""
@@ -76,6 +74,11 @@ class Report:
             avg["curve"] = np.mean(curves, axis=0).tolist() if all(curves) else None
             seeds.append(avg)
         return _summarise(seeds)
+
+
+def _number(value: float | None) -> float:
+    """A feasibility, NaN for a model without reachable sets (which has none)."""
+    return float("nan") if value is None else value
 
 
 def _summarise(per_seed: list[dict] | None) -> dict | None:
@@ -113,7 +116,7 @@ def _full_table(report: Report, steps: int, scene: str | None) -> str:
         ms = "" if np.isnan(v["ms"]) else f"{v['ms']:.2f}"
         lines.append(f"| {row.label} | {v['windows']} | {v['ade']:.3f} ± {v['ade_sd']:.3f} "
                      f"| {v['fde']:.3f} ± {v['fde_sd']:.3f} | {v['mm']:.3f} | {v['feas']:.3f} | {ms} |")
-    note = f"\n\nGround-truth feasibility on these windows: {gt:.3f}." if gt is not None else ""
+    note = f"\n\nGround-truth feasibility on these windows: {gt:.3f}." if gt is not None and gt == gt else ""
     return "\n".join(lines) + note
 
 
@@ -163,8 +166,8 @@ def markdown(report: Report, figures: dict[str, str]) -> str:
         f"Subsampling, the same for every row: at most {a.max_instants or 'all'} evenly spaced test instants "
         "per scene; every full window (8 observed + the horizon) of those instants is scored (counts in the "
         f"tables). Best of {a.num_samples}, each minimum over the samples taken separately (Social-GAN style). "
-        "Rows 'representatives of M' draw M samples per agent and return 20 of them (k-medoids, "
-        "`model.representatives`; the choice never sees the ground truth): selection from M samples. "
+        "Rows with a draw M draw M samples per agent and return 20 representatives of them (chosen by the "
+        "row's selection, `model.representatives`; the choice never sees the ground truth). "
         "CV and CV-S (Gaussian heading noise, σ = 25°) run on the same windows in the same run. "
         "Multimodality: mean l2 distance between 20 random pairs of samples of one input. Sample feasibility: "
         "share of the samples' chunk transitions inside the backward reachable sets. ms per agent: forecast "
@@ -195,7 +198,12 @@ def markdown(report: Report, figures: dict[str, str]) -> str:
 
 # -- figures ----------------------------------------------------------------------------------------------
 def draw_figures(report: Report, out: Path, example_model) -> dict[str, str]:
-    import matplotlib
+    """The figures' file names and notes; none without matplotlib (the ``bench`` extra), the tables still come."""
+    try:
+        import matplotlib
+    except ImportError:
+        print("matplotlib is not installed (pip install -e '.[bench]'): no figures this time", flush=True)
+        return {}
 
     matplotlib.use("Agg")
     figures: dict[str, str] = {}
@@ -242,14 +250,13 @@ def _examples_figure(report: Report, out: Path, example_model, figures: dict[str
     loader, row = example_model
     a = report.args
     steps = max(a.future_steps)
-    spec = EvalSpec(future_steps=steps, num_samples=a.num_samples, seed=a.seeds[0], guidance_scale=row.scale,
+    spec = EvalSpec(future_steps=steps, num_samples=a.num_samples, seed=a.seeds[0], guidance_scale=row.guidance_scale,
                     max_instants=a.max_instants, draw=row.draw)
     panels = []
     for scene in a.scenes:
-        fc = loader(scene)
+        fc = loader(scene)  # served with the row's inference settings
         if fc is None:
             continue
-        row.configure(fc)
         w, samples, _ = forecast_instants(fc, scene_instants(fc, a.data_dir, scene, spec)[:EXAMPLE_POOL], spec)
         idx = _pick_examples(w, steps)
         panels += [(scene, int(i), w.history[i], w.future[i, :steps], samples[i]) for i in idx]
@@ -270,7 +277,7 @@ def _examples_figure(report: Report, out: Path, example_model, figures: dict[str
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     axes.flat[0].legend(fontsize=7, loc="best")
-    title = f"{row.label}, 8→{steps}, guidance scale {row.scale:g}, base seed {a.seeds[0]}"
+    title = f"{row.label}, 8→{steps}, guidance scale {row.guidance_scale:g}, base seed {a.seeds[0]}"
     title = textwrap.fill(title, 40 * EXAMPLES_PER_SCENE)  # long row labels: wrapped, not cut
     fig.suptitle(title, fontsize=9)
     # tight_layout leaves the suptitle out: keep 0.18 in per title line free above the panels

@@ -1,8 +1,8 @@
 """Latency against M (`draw`): one forecast of A walkers returning 20 samples, drawn i.i.d. or chosen from M.
 
-The accuracy against M lives in ``scripts/benchmark_selection.py`` (one pool of samples scored for every M
-and selection); this script measures what the M costs a caller, through the Forecaster call the service
-makes for one request (the HTTP layer adds a few ms on top, ``scripts/benchmark_http_overhead.py``).
+The accuracy with ``draw`` is the accuracy benchmark's (``scripts/benchmark_accuracy.py``, rows with a draw);
+this script measures what the M costs a caller, through the Forecaster call the service makes for one
+request (the HTTP layer adds its parsing and transport on top).
 The selection is the bundle's unless ``--selection`` names another. Calls of each (A, M) are warmed up
 first, then interleaved over the draws round by round, so a slow spell on a shared machine hits every M.
 
@@ -25,12 +25,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import provenance
 import torch
 
 from model.config import SELECTIONS
-from model.forecaster import SceneRequest
-from model.loading import load_forecaster
-from model.reports import provenance
+from model.forecaster import SceneRequest, load_forecaster
 
 RESULTS = Path(__file__).resolve().parent / "results"
 K = 20
@@ -86,7 +85,7 @@ def main() -> int:
              f"Commit {meta['commit']}, checkpoint {meta['checkpoint_sha256']}, selection {meta['selection']}, "
              f"guidance scale {scale}, {meta['machine']}, {meta['date']}, {meta['seconds']} s. In-process "
              f"Forecaster.forecast of one request, 20 samples returned, median of {args.repeats} calls per cell, "
-             "the draws interleaved. Accuracy against M: selection.md.", "",
+             "the draws interleaved.", "",
              "| M (drawn) | " + " | ".join(f"{a} agent{'s' * (a > 1)} (ms)" for a in args.agents) + " | "
              + " | ".join(f"× M=20 at {a}" for a in args.agents) + " |",
              "|---" * (1 + 2 * len(args.agents)) + "|"]

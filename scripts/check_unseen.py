@@ -13,7 +13,7 @@ kinds of unseen data:
 - ``shipped``: the shipped checkpoint on the ``*_val.txt`` parts of every recording, which its weights were
   never trained on (they chose its epoch only; the manifest's ``provenance`` names both lists).
 
-    python scripts/check_unseen.py --data-dir ../shared/data/eth_ucy [--folds runs/folds_new] \\
+    python scripts/check_unseen.py --data-dir path/to/eth_ucy [--folds runs/folds_new] \\
         [--checkpoint model/weights/default] [--max-instants 150] [--seeds 0 1 2]
 
 Writes ``scripts/results/unseen.json`` and ``unseen.md`` (command, commit, checkpoint hashes, machine, date).
@@ -32,16 +32,15 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import provenance
 import torch
 
 from model.data.reader import Recording, Track
 from model.data.splits import SCENES, load_split
 from model.evaluate import EvalSpec, forecast_instants
-from model.forecaster import Forecaster
+from model.forecaster import Forecaster, load_forecaster
 from model.instants import instants
-from model.loading import load_forecaster
 from model.metrics import constant_velocity_sampled, min_ade_fde
-from model.reports import provenance
 
 RESULTS = Path(__file__).resolve().parent.parent / "scripts" / "results"
 
