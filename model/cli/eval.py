@@ -18,7 +18,8 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                        "request per test instant as a tracker would send it (model.instants)",
                        formatter_class=DefaultsHelpFormatter)
     p.add_argument("--checkpoint", help="checkpoint directory (omit: the shipped one)")
-    p.add_argument("--data-dir", required=True, help="ETH/UCY root (<scene>/<split>/*.txt)")
+    p.add_argument("--data-dir", help="ETH/UCY root (<scene>/<split>/*.txt; `reachcast data eth-ucy` builds it); "
+                   "required without --unseen")
     p.add_argument("--scene", choices=SCENE_CHOICES, default="all",
                    help="test scene, or 'all' for the five (use per-fold checkpoints for a fair number)")
     p.add_argument("--future-steps", type=int, choices=(12, 24), default=12, help="forecast horizon, in steps")
@@ -33,7 +34,26 @@ def add_eval_parser(sub: argparse._SubParsersAction) -> None:
                    help="sampler: DDIM with this many steps, 0 for DDPM over all K steps (omit: the checkpoint's)")
     p.add_argument("--out", help="write the metrics as JSON here")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_unseen_args(p)
     p.set_defaults(func=run_eval)
+
+
+def _add_unseen_args(p: argparse.ArgumentParser) -> None:
+    from model.cross_dataset import CheckSpec
+    from model.data.unseen import DEFAULT_UNSEEN_DIR, SETS
+
+    g = p.add_argument_group("the cross-dataset check (--unseen; data/unseen/SOURCE.md gives its sampling rule)")
+    g.add_argument("--unseen", action="store_true",
+                   help="score the unseen sets instead of ETH/UCY: every engine, i.i.d. and with a draw, by speed "
+                   "bin and behaviour, at 8->12 and 8->24 (--num-samples and --seed apply; --out gets the JSON, "
+                   "and the markdown table beside it as .md)")
+    g.add_argument("--unseen-dir", default=str(DEFAULT_UNSEEN_DIR),
+                   help="folder of the sets (arxiepiskopi1/, citr/, vru/); a set it lacks is read from the "
+                   "repository's data/unseen where it ships, else skipped")
+    g.add_argument("--sets", nargs="+", choices=SETS, default=list(SETS), help="the sets to score")
+    g.add_argument("--max-agents", type=int, default=CheckSpec.max_agents,
+                   help="instants are taken, in a shuffled order, until this many agents (VRU: all its windows)")
+    g.add_argument("--unseen-draw", type=int, default=CheckSpec.draw, help="M of the rows with a draw")
 
 
 METRIC_HEADER = ("| windows | minADE@K (m) | minFDE@K (m) | MM (m) | sample feas | GT feas "
@@ -82,9 +102,14 @@ def _warn_if_trained_on(checkpoint: str | None, data_dir: str, scenes: tuple[str
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    if args.unseen:
+        return run_unseen(args)
+    if not args.data_dir:
+        raise ValueError("--data-dir is required (the ETH/UCY layout that `reachcast data eth-ucy --out DIR` "
+                         "builds), or --unseen for the unseen sets")
     from model.data.splits import SCENES
     from model.evaluate import EvalSpec, average, evaluate_scene
-    from model.loading import load_forecaster
+    from model.forecaster import load_forecaster
 
     fc = load_forecaster(args.checkpoint)  # ours or a baseline's
     if args.ddim_steps is not None:
@@ -105,3 +130,89 @@ def run_eval(args: argparse.Namespace) -> int:
         Path(args.out).write_text(json.dumps(payload, indent=2, default=str) + "\n")
         print(f"metrics written to {args.out}")
     return 0
+
+
+def run_unseen(args: argparse.Namespace) -> int:
+    """``reachcast eval --unseen``: the cross-dataset check (model.cross_dataset), a table and JSON."""
+    from model.cross_dataset import CheckSpec, run_check
+    from model.forecaster import load_forecaster
+
+    if args.max_agents < 1 or args.num_samples < 1 or args.unseen_draw < args.num_samples:
+        raise ValueError("--max-agents and --num-samples must be >= 1, and --unseen-draw >= --num-samples")
+    fc = load_forecaster(args.checkpoint)
+    spec = CheckSpec(num_samples=args.num_samples, seed=args.seed, draw=args.unseen_draw, max_agents=args.max_agents)
+    log = (lambda _: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    result = run_check(fc, args.unseen_dir, tuple(args.sets), spec, log)
+    result["checkpoint"] = {"name": fc.info.name, "sha256": fc.info.checkpoint_sha256}
+    table = unseen_markdown(result)
+    print(table)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1) + "\n")
+        out.with_suffix(".md").write_text(table + "\n")
+        print(f"results written to {out} and {out.with_suffix('.md')}")
+    return 0
+
+
+def _pair(a: float | None, b: float | None, digits: int = 2) -> str:
+    return "n/a" if a is None or b is None else f"{a:.{digits}f}/{b:.{digits}f}"
+
+
+def _ratio_cell(c: dict) -> str:
+    return f"{_pair(c.get('ade_ratio'), c.get('fde_ratio'))} ({c['agents']})" if c["agents"] else "– (0)"
+
+
+def unseen_markdown(result: dict) -> str:
+    """The check's tables: per horizon, each set and request kind (overall and by speed bin), the mean over the
+    sets, and each set's behaviours where it has them (VRU)."""
+    from model.cross_dataset import HORIZONS
+
+    spec, ck = result["spec"], result.get("checkpoint", {})
+    lines = [f"Checkpoint {ck.get('name', '?')} ({str(ck.get('sha256', ''))[:16]}). Requests: seed {spec['seed']}, "
+             f"{spec['num_samples']} samples, one per instant; at most {spec['max_agents']} agents a set; CV-S "
+             f"numpy seed {spec['seed']}. Ratio cells: the model's minADE/minFDE over CV-S's on the same agents "
+             "(agents)."]
+    lines += [f"- {name}: skipped ({s['skipped']})" for name, s in result["sets"].items() if "skipped" in s]
+    for horizon in map(str, HORIZONS):
+        lines += _horizon_tables(result, horizon)
+    return "\n".join(lines)
+
+
+def _horizon_tables(result: dict, horizon: str) -> list[str]:
+    from model.data.unseen import speed_bin_names
+
+    bins = speed_bin_names()
+    rows, behaviour_tables = [], []
+    for name, s in result["sets"].items():
+        h = s.get("horizons", {}).get(horizon)
+        if h is None:
+            continue
+        if h.get("too_few"):
+            rows.append(f"| {name} ({h['agents']}) | too few windows this long |" + " |" * (3 + len(bins)))
+            continue
+        for label, r in h["rows"].items():
+            a = r["all"]
+            rows.append(f"| {name} ({h['agents']}) | {label} | {_pair(a['ade'], a['fde'], 3)} | "
+                        f"{_pair(a['cvs_ade'], a['cvs_fde'], 3)} | **{_pair(a['ade_ratio'], a['fde_ratio'])}** | "
+                        + " | ".join(_ratio_cell(r["speed"][b]) for b in bins) + " |")
+        behaviour_tables += _behaviour_table(name, horizon, h["rows"])
+    if not rows:
+        return []
+    means = [f"| mean of {m['sets']} sets | {label} | | | **{_pair(m['ade_ratio'], m['fde_ratio'])}** |"
+             + " |" * len(bins) for label, m in result["mean"].get(horizon, {}).items()]
+    head = ("| set (agents) | request | minADE/minFDE (m) | CV-S (m) | model/CV-S | "
+            + " | ".join(f"last speed {b}" for b in bins) + " |")
+    return ["", f"## 8 → {horizon}", "", head, "|---" * (5 + len(bins)) + "|", *rows, *means, *behaviour_tables]
+
+
+def _behaviour_table(name: str, horizon: str, rows: dict) -> list[str]:
+    """The set's ratio cells by behaviour, one row a request kind; nothing for a set without behaviours."""
+    labelled = {label: r["behaviour"] for label, r in rows.items() if "behaviour" in r}
+    if not labelled:
+        return []
+    names = list(next(iter(labelled.values())))
+    out = ["", f"{name} by behaviour, 8 → {horizon}:", "", "| request | " + " | ".join(names) + " |",
+           "|---" * (1 + len(names)) + "|"]
+    return out + [f"| {label} | " + " | ".join(_ratio_cell(cells[n]) for n in names) + " |"
+                  for label, cells in labelled.items()]
