@@ -134,6 +134,11 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def run_unseen(args: argparse.Namespace) -> int:
     """``reachcast eval --unseen``: the cross-dataset check (model.cross_dataset), a table and JSON."""
+    import shlex
+    import time
+
+    import torch
+
     from model.cross_dataset import CheckSpec, run_check
     from model.forecaster import load_forecaster
 
@@ -142,8 +147,12 @@ def run_unseen(args: argparse.Namespace) -> int:
     fc = load_forecaster(args.checkpoint)
     spec = CheckSpec(num_samples=args.num_samples, seed=args.seed, draw=args.unseen_draw, max_agents=args.max_agents)
     log = (lambda _: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    started = time.time()
     result = run_check(fc, args.unseen_dir, tuple(args.sets), spec, log)
     result["checkpoint"] = {"name": fc.info.name, "sha256": fc.info.checkpoint_sha256}
+    result["run"] = {"command": shlex.join(["reachcast", *getattr(args, "argv", ["eval", "--unseen"])]),
+                     "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                     "seconds": round(time.time() - started), "torch_threads": torch.get_num_threads()}
     table = unseen_markdown(result)
     print(table)
     if args.out:
@@ -168,8 +177,10 @@ def unseen_markdown(result: dict) -> str:
     sets, and each set's behaviours where it has them (VRU)."""
     from model.cross_dataset import HORIZONS
 
-    spec, ck = result["spec"], result.get("checkpoint", {})
-    lines = [f"Checkpoint {ck.get('name', '?')} ({str(ck.get('sha256', ''))[:16]}). Requests: seed {spec['seed']}, "
+    spec, ck, run = result["spec"], result.get("checkpoint", {}), result.get("run", {})
+    lines = [f"`{run['command']}` ({run['date']}, {run['seconds']} s, {run['torch_threads']} torch threads)", ""] \
+        if run else []
+    lines += [f"Checkpoint {ck.get('name', '?')} ({str(ck.get('sha256', ''))[:16]}). Requests: seed {spec['seed']}, "
              f"{spec['num_samples']} samples, one per instant; at most {spec['max_agents']} agents a set; CV-S "
              f"numpy seed {spec['seed']}. Ratio cells: the model's minADE/minFDE over CV-S's on the same agents "
              "(agents)."]
