@@ -22,8 +22,8 @@ def add_bundle_tool_parsers(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_set_inference)
 
     a = sub.add_parser("attach-set-generator", formatter_class=DefaultsHelpFormatter,
-                       help="add a trained set generator to a bundle (train it with train-baseline --kind "
-                       "set-generator --codec-from the bundle)")
+                       help="add a trained set generator to a bundle (train it with train --stage set-generator "
+                       "--codec-from the bundle)")
     a.add_argument("--checkpoint", required=True, help="checkpoint directory (rewritten atomically)")
     a.add_argument("--from", dest="sources", required=True, nargs="+", metavar="SOURCE",
                    help="the set-generator checkpoint, trained over this bundle's codec; several (trained alike "

@@ -1,5 +1,5 @@
-"""The model's commands of the ``reachcast`` console script: train, eval, brs, set-inference, upgrade-checkpoint,
-train-baseline.
+"""The model's commands of the ``reachcast`` console script: train, eval, data, brs, set-inference,
+attach-set-generator, upgrade-checkpoint, train-baseline.
 
 The console script itself is ``service.cli:main``, which adds ``serve`` and ``serve-ray``: model/ never imports
 service/.
@@ -16,16 +16,19 @@ from model.cli.settings import add_inference_args, build_step, inference_changes
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
+    from model.cli.set_generator_stage import STAGE as SET_GENERATOR_STAGE
+    from model.cli.set_generator_stage import add_set_generator_args
     from model.config import CONTEXT_KINDS, DataConfig, PolicyConfig, TrainConfig
     from model.train import TrainJob
 
-    p = sub.add_parser("train", help="train the codec and the policy into a checkpoint bundle",
-                       formatter_class=DefaultsHelpFormatter)
+    p = sub.add_parser("train", help="train the codec and the policy into a checkpoint bundle, or a set generator "
+                       "over one", formatter_class=DefaultsHelpFormatter)
     p.add_argument("--data-dir", help="ETH/UCY root (<scene>/<split>/*.txt); omit for synthetic walkers")
     p.add_argument("--scene", default="all", help="leave-one-out fold (eth, hotel, univ, zara1, zara2) or 'all'")
     p.add_argument("--out", required=True, help="checkpoint directory to write")
-    p.add_argument("--stage", choices=("all", "codec", "policy"), default="all",
-                   help="'policy' retrains the policy on the codec already in --out")
+    p.add_argument("--stage", choices=("all", "codec", "policy", SET_GENERATOR_STAGE), default="all",
+                   help="'policy' retrains the policy on the codec already in --out; 'set-generator' trains a set "
+                   "generator over the codec of --codec-from into a checkpoint at --out")
     tc = TrainConfig()
     p.add_argument("--seed", type=int, default=tc.seed, help="seed of the data order, init and noise")
     p.add_argument("--codec-epochs", type=int, default=tc.codec_epochs, help="codec training epochs")
@@ -62,6 +65,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_inference_args(p)
     _add_training_options(p, tc)
+    add_set_generator_args(p)
     p.set_defaults(func=run_train)
 
 
@@ -153,9 +157,11 @@ def train_job(args: argparse.Namespace):
     """The ``model.train.TrainJob`` a ``reachcast train`` command line asks for."""
     from pathlib import Path
 
+    from model.cli.set_generator_stage import refuse_own_options
     from model.config import CodecConfig, PolicyConfig, TrainConfig
     from model.train import TrainJob
 
+    refuse_own_options(args)
     dc = _data_config(args)
     return TrainJob(
         out=Path(args.out), data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene, data=dc,
@@ -177,6 +183,10 @@ def run_train(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    from model.cli.set_generator_stage import STAGE, run_set_generator_stage
+
+    if args.stage == STAGE:
+        return run_set_generator_stage(args)
     path = run_training(train_job(args))
     print(f"checkpoint written to {path}")
     return 0
@@ -199,7 +209,7 @@ def build_parser(*more_commands: Callable[[argparse._SubParsersAction], object])
     from model.cli.bundle_tools import add_bundle_tool_parsers
 
     add_bundle_tool_parsers(sub)
-    from model.baselines.cli import add_train_baseline_parser
+    from model.cli.train_baseline import add_train_baseline_parser
 
     add_train_baseline_parser(sub)
     for add in more_commands:

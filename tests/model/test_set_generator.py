@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import torch
 
-from model.baselines.train import BaselineJob, BaselineTrainConfig, run_baseline_training
 from model.checkpoint import CheckpointError, read_manifest, rewrite_bundle
 from model.cli.main import main
 from model.codec.chunking import decode_from, encode_search, start_frames
 from model.config import DataConfig, to_dict
 from model.data.synthetic import synthetic_recordings
 from model.data.windows import make_windows
+from model.fitting import FitConfig
 from model.forecaster import Forecaster, SceneRequest, load_forecaster
 from model.frames import agent_frame, to_frame
 from model.metrics import constant_velocity, min_ade_fde
@@ -32,20 +32,21 @@ from model.set_generator import (
     draw_world,
     set_noise,
 )
+from model.set_generator_train import SetGeneratorJob, run_set_generator_training
 from service.settings import Settings
 from tests.live_server import LiveServer
 
-TRAIN = BaselineTrainConfig(seed=0, epochs=10, batch_size=64, lr=3e-3, max_batches_per_epoch=30)
+TRAIN = FitConfig(seed=0, epochs=10, batch_size=64, lr=3e-3, max_batches_per_epoch=30)
 
 
 @pytest.fixture(scope="module")
 def set_checkpoint(tiny_reach_checkpoint, tmp_path_factory) -> Path:
-    """A set generator trained over the tiny bundle's codec (``train-baseline --kind set-generator``)."""
+    """A set generator trained over the tiny bundle's codec (``train --stage set-generator``)."""
     torch.set_num_threads(1)
-    return run_baseline_training(BaselineJob(
-        kind="set-generator", out=tmp_path_factory.mktemp("setgen") / "set", codec_from=tiny_reach_checkpoint,
+    return run_set_generator_training(SetGeneratorJob(
+        out=tmp_path_factory.mktemp("setgen") / "set", codec_from=tiny_reach_checkpoint,
         progress=False, synthetic_recordings=8, train=TRAIN,
-        set_generator=SetGeneratorConfig(d_model=32, hidden=64, draws=8)))
+        model=SetGeneratorConfig(d_model=32, hidden=64, draws=8)))
 
 
 @pytest.fixture(scope="module")
@@ -238,10 +239,10 @@ def test_set_inference_switches_the_mirror_on_and_refuses_a_non_boolean(attached
 def second_set_checkpoint(tiny_reach_checkpoint, tmp_path_factory) -> Path:
     """A second set generator of the same recipe and codec, from another training seed."""
     torch.set_num_threads(1)
-    return run_baseline_training(BaselineJob(
-        kind="set-generator", out=tmp_path_factory.mktemp("setgen") / "set1", codec_from=tiny_reach_checkpoint,
+    return run_set_generator_training(SetGeneratorJob(
+        out=tmp_path_factory.mktemp("setgen") / "set1", codec_from=tiny_reach_checkpoint,
         progress=False, synthetic_recordings=8, train=dataclasses.replace(TRAIN, seed=1),
-        set_generator=SetGeneratorConfig(d_model=32, hidden=64, draws=8)))
+        model=SetGeneratorConfig(d_model=32, hidden=64, draws=8)))
 
 
 def test_an_ensemble_draws_each_future_from_one_of_its_members(tiny_reach_checkpoint, set_checkpoint,
@@ -269,10 +270,10 @@ def test_an_ensemble_draws_each_future_from_one_of_its_members(tiny_reach_checkp
 
 def test_an_ensemble_of_unlike_generators_or_a_bad_member_count_is_refused(tiny_reach_checkpoint, set_checkpoint,
                                                                          tmp_path, capsys):
-    other = run_baseline_training(BaselineJob(
-        kind="set-generator", out=tmp_path / "wide", codec_from=tiny_reach_checkpoint, progress=False,
+    other = run_set_generator_training(SetGeneratorJob(
+        out=tmp_path / "wide", codec_from=tiny_reach_checkpoint, progress=False,
         synthetic_recordings=2, train=dataclasses.replace(TRAIN, epochs=1, max_batches_per_epoch=1),
-        set_generator=SetGeneratorConfig(d_model=32, hidden=48, draws=8)))
+        model=SetGeneratorConfig(d_model=32, hidden=48, draws=8)))
     assert main(["attach-set-generator", "--checkpoint", str(tiny_reach_checkpoint), "--out", str(tmp_path / "x"),
                  "--from", str(set_checkpoint), str(other)]) == 2
     assert "share one config" in capsys.readouterr().err and not (tmp_path / "x").exists()
@@ -345,17 +346,34 @@ def test_the_attached_bundle_records_the_generator_and_its_training(attached, se
 
 
 def test_the_cli_trains_a_set_generator_and_refuses_bad_draws(tiny_reach_checkpoint, tmp_path, capsys):
-    base = ["train-baseline", "--kind", "set-generator", "--codec-from", str(tiny_reach_checkpoint), "--quiet",
+    base = ["train", "--stage", "set-generator", "--codec-from", str(tiny_reach_checkpoint), "--quiet",
             "--out", str(tmp_path / "s")]
-    assert main(base + ["--draws", "0"]) == 2
-    assert "--draws" in capsys.readouterr().err and not (tmp_path / "s").exists()
-    assert main(base + ["--hidden", "0"]) == 2
-    assert "--hidden" in capsys.readouterr().err and not (tmp_path / "s").exists()
-    assert main(base + ["--epochs", "1", "--max-batches", "2", "--d-model", "16", "--draws", "4", "--horizons", "8",
-                        "--residuals", "meters", "--hidden", "24", "--fde-weight", "2"]) == 0
-    cfg = json.loads((tmp_path / "s" / "manifest.json").read_text())["configs"]["set_generator"]
+    assert main(base + ["--set-draws", "0"]) == 2
+    assert "draws must be >= 1" in capsys.readouterr().err and not (tmp_path / "s").exists()
+    assert main(base + ["--set-hidden", "0"]) == 2
+    assert "hidden must be >= 1" in capsys.readouterr().err and not (tmp_path / "s").exists()
+    assert main(base + ["--set-epochs", "1", "--max-batches", "2", "--set-d-model", "16", "--set-draws", "4",
+                        "--set-horizons", "8", "--set-residuals", "meters", "--set-hidden", "24",
+                        "--set-fde-weight", "2", "--seed", "3", "--threads", "1"]) == 0
+    m = json.loads((tmp_path / "s" / "manifest.json").read_text())
+    cfg = m["configs"]["set_generator"]
     assert cfg["draws"] == 4 and cfg["horizons"] == [8] and cfg["speed_scaled"] is False
-    assert cfg["hidden"] == 24 and cfg["fde_weight"] == 2.0
+    assert cfg["hidden"] == 24 and cfg["fde_weight"] == 2.0 and cfg["d_model"] == 16
+    assert m["kind"] == "set-generator" and m["train_config"]["epochs"] == 1 and m["train_config"]["seed"] == 3
+    assert m["build"][0]["argv"][:4] == ["reachcast", "train", "--stage", "set-generator"]
+
+
+def test_the_set_generator_is_trained_by_train_and_its_options_by_no_other_stage(tiny_reach_checkpoint, tmp_path,
+                                                                                 capsys):
+    out = str(tmp_path / "s")
+    assert main(["train", "--stage", "set-generator", "--out", out, "--quiet"]) == 2
+    assert "needs --codec-from" in capsys.readouterr().err
+    assert main(["train", "--stage", "policy", "--out", out, "--set-epochs", "2", "--codec-from", out]) == 2
+    assert "--codec-from, --set-epochs go with --stage set-generator only" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # train-baseline keeps the paper's two baselines
+        main(["train-baseline", "--kind", "set-generator", "--codec-from", str(tiny_reach_checkpoint), "--out", out])
+    assert "invalid choice: 'set-generator'" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
 
 
 def test_the_matrix_form_search_picks_the_codes_of_the_direct_search(forecaster):

@@ -10,8 +10,8 @@ from model.config import TRAIN_CONTEXTS
 
 
 def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train-baseline", help="train a baseline forecaster (diffusion-bc, autoregressive) or the "
-                       "best-of-K set generator",
+    p = sub.add_parser("train-baseline", help="train a paper baseline (diffusion-bc, autoregressive) for the accuracy "
+                       "benchmark (the set generator: train --stage set-generator)",
                        formatter_class=DefaultsHelpFormatter)
     p.add_argument("--kind", required=True, choices=KINDS, help="which model")
     p.add_argument("--codec-from", required=True,
@@ -25,17 +25,6 @@ def add_train_baseline_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-batches", type=int, default=400, help="batches per epoch at most (0: all)")
     p.add_argument("--lr", type=float, default=1e-3, help="AdamW learning rate")
     p.add_argument("--d-model", type=int, default=128, help="width of the history encoding and the network")
-    p.add_argument("--draws", type=int, default=20,
-                   help="set-generator: draws per training window, of which the nearest learns (the K of best-of-K)")
-    p.add_argument("--horizons", type=int, nargs="+", default=[12, 24],
-                   help="set-generator: steps at which the best of the draws is scored in training")
-    p.add_argument("--fde-weight", type=float, default=1.0,
-                   help="set-generator: weight of a draw's final displacement next to its average one in training")
-    p.add_argument("--hidden", type=int, default=256,
-                   help="set-generator: width of its history encoder's and decoder's hidden layers")
-    p.add_argument("--residuals", choices=("steps", "meters"), default="steps",
-                   help="set-generator: its draws' departures from constant velocity in units of the walker's last "
-                   "step length, or in meters")
     p.add_argument("--beam", type=int, default=0,
                    help="closed-loop encoding beam of the autoregressive targets (0: the bundle's)")
     p.add_argument("--val-stride", type=int, default=2, help="use every n-th validation window")
@@ -59,19 +48,13 @@ def baseline_job(args: argparse.Namespace):
     from model.baselines.diffusion_bc import DiffusionBCConfig
     from model.baselines.train import BaselineJob, BaselineTrainConfig
     from model.bundle import command_step
-    from model.set_generator import SetGeneratorConfig
 
-    if args.threads < 0 or args.val_stride < 1 or args.max_batches < 0 or args.beam < 0 or args.d_model < 1 \
-            or args.draws < 1 or args.hidden < 1 or not args.fde_weight >= 0:
-        raise ValueError("--threads, --max-batches, --beam and --fde-weight must be >= 0; --val-stride, --d-model, "
-                         "--draws and --hidden >= 1")
+    if args.threads < 0 or args.val_stride < 1 or args.max_batches < 0 or args.beam < 0 or args.d_model < 1:
+        raise ValueError("--threads, --max-batches and --beam must be >= 0; --val-stride and --d-model >= 1")
     return BaselineJob(
         kind=args.kind, out=Path(args.out), codec_from=Path(args.codec_from),
         data_dir=Path(args.data_dir) if args.data_dir else None, scene=args.scene,
         diffusion=DiffusionBCConfig(d_model=args.d_model), autoregressive=ARConfig(d_model=args.d_model),
-        set_generator=SetGeneratorConfig(d_model=args.d_model, hidden=args.hidden, draws=args.draws,
-                                         horizons=tuple(args.horizons), fde_weight=args.fde_weight,
-                                         speed_scaled=args.residuals == "steps"),
         train=BaselineTrainConfig(seed=args.seed, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                                   max_batches_per_epoch=args.max_batches, train_context=args.train_context,
                                   augment_copies=args.augment_copies, augment_scale=args.augment_scale,
