@@ -11,6 +11,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
+from model.cli.arg_types import non_negative_float, non_negative_int, share
 from model.cli.help import DefaultsHelpFormatter
 from model.cli.settings import add_inference_args, build_step, inference_changes
 
@@ -45,19 +46,19 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-layers", type=int, default=pc.n_layers, help="transformer denoiser blocks")
     p.add_argument("--prediction", choices=("codes", "sample", "epsilon"), default=pc.prediction,
                    help="denoiser output: codes (code logits; measured best), sample (clean bits) or epsilon")
-    p.add_argument("--history-dropout", type=_share, default=pc.history_dropout,
+    p.add_argument("--history-dropout", type=share, default=pc.history_dropout,
                    help="share of the policy's training windows whose history is truncated at random (down to "
                    "min_history), so that it serves short tracks; the benchmark scores full histories")
     p.add_argument("--plain-vq", action="store_true", help="plain VQ-VAE without the top (context) level")
     p.add_argument("--future-steps", type=int, default=DataConfig().future_steps,
                    help="longest training future (steps)")
-    p.add_argument("--context-sectors", type=_non_negative_int, default=DataConfig().context_sectors,
+    p.add_argument("--context-sectors", type=non_negative_int, default=DataConfig().context_sectors,
                    help="angular sectors of the social context (0: no social context; the codec then has no "
                    "top level, and agents sent together do not affect each other)")
     p.add_argument("--context-kind", choices=CONTEXT_KINDS, default=DataConfig().context_kind,
                    help="social context: nearness per angular sector, or the nearest neighbours' offsets and "
                    "relative velocities")
-    p.add_argument("--context-neighbors", type=_non_negative_int, default=DataConfig().context_neighbors,
+    p.add_argument("--context-neighbors", type=non_negative_int, default=DataConfig().context_neighbors,
                    help="neighbours a 'tracks' context describes, nearest first")
     p.add_argument("--synthetic-recordings", type=int, default=TrainJob.synthetic_recordings,
                    help="recordings of synthetic walkers without --data-dir")
@@ -95,44 +96,12 @@ def _add_training_options(p: argparse.ArgumentParser, tc) -> None:
                    help="policy learning rate after the warm-up")
     g.add_argument("--lr-warmup-epochs", type=int, default=tc.lr_warmup_epochs,
                    help="linear warm-up epochs of the policy learning rate")
-    g.add_argument("--weight-decay", type=_non_negative_float, default=tc.weight_decay,
+    g.add_argument("--weight-decay", type=non_negative_float, default=tc.weight_decay,
                    help="AdamW's decoupled weight decay, codec and policy (a regulariser for folds that over-fit)")
 
 
 TRAINING_OPTION_FIELDS = ("augment_copies", "augment_reflect", "augment_scale", "history_noise_m", "train_context",
                           "epoch_metric", "patience", "ema_decay", "lr_schedule", "lr_warmup_epochs", "weight_decay")
-
-
-def _share(text: str) -> float:
-    """argparse type: a number in [0, 1]."""
-    value = _non_negative_float(text)
-    if value > 1:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
-    return value
-
-
-def _non_negative_float(text: str) -> float:
-    """argparse type: a finite float >= 0, so a typo is a usage error, not a diverging run."""
-    import math
-
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return value
 
 
 def _data_config(args: argparse.Namespace):

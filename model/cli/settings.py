@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from model.bundle import BuildStep, command_step
+from model.cli.arg_types import parse_bool
 from model.config import (
     CONTEXT_SOURCES,
     FINAL_TOKENS,
@@ -57,14 +58,6 @@ HELP = {
 }
 
 
-def _parse_bool(text: str) -> bool:
-    if text.lower() in ("true", "1", "yes", "on"):
-        return True
-    if text.lower() in ("false", "0", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
-
-
 def add_inference_args(p: argparse.ArgumentParser) -> None:
     """One ``--flag`` per InferenceConfig field; left out, it is absent from ``args`` (keep the bundle's value)."""
     group = p.add_argument_group("inference settings (recorded in the manifest; omitted: the bundle's, "
@@ -72,7 +65,7 @@ def add_inference_args(p: argparse.ArgumentParser) -> None:
     hints = typing.get_type_hints(InferenceConfig)
     for f in dataclasses.fields(InferenceConfig):
         kind = hints[f.name]
-        parse = _parse_bool if kind is bool else kind
+        parse = parse_bool if kind is bool else kind
         group.add_argument("--" + f.name.replace("_", "-"), dest=f"inference_{f.name}", type=parse,
                            default=argparse.SUPPRESS, choices=CHOICES.get(f.name),
                            metavar=None if f.name in CHOICES else kind.__name__.upper(),
