@@ -139,7 +139,7 @@ class TrainConfig:
     max_batches_per_epoch: int = 400  # 0: the whole split each epoch
     encode_beam: int = 1  # beam of the closed-loop encoding that makes the policy's target tokens
     val_stride: int = 2  # model selection on every n-th validation window (speed)
-    # Recipe options (scripts/results/accuracy.md measures them); the defaults are the old recipe.
+    # Recipe options (the accuracy benchmark compares them); the defaults train as bundles did before they existed.
     augment_copies: int = 0  # extra copies of every training recording, each rotated by a random angle
     augment_reflect: float = 0.5  # share of those copies that are also mirrored (y -> -y)
     augment_scale: float = 1.0  # those copies' positions (so speeds) scaled log-uniformly in [1/s, s] (1: off)
@@ -212,7 +212,7 @@ class InferenceConfig:
     steps: int = 0  # DDIM steps, 1 .. K; must be 0 with "ddpm" (it always runs all K)
     default_guidance_scale: float = 1.0  # scale a request without one gets (0: guidance off; no sets: 0)
     # The guidance plan (model.diffusion.sampler.GuidancePlan). The paper's Algorithm 1 is ("provisional", 0,
-    # 1.0, 0.5, "code_vector"); these defaults were measured better on ETH/UCY (scripts/results/reachability.md).
+    # 1.0, 0.5, "code_vector"); these defaults raise feasibility where that plan did not, at half its cost.
     guide_point: str = "pred_x0"  # gradient at the clean estimate, or Algorithm 1's "provisional" A'_k
     guide_last_steps: int = 5  # guide only the last n reverse steps (0: every step)
     guide_gain: float = 90.0  # multiplies the requested guidance scale (scale 1 = this strength)
@@ -222,22 +222,23 @@ class InferenceConfig:
     context_source: str = "neighbors"  # "none" | "neighbors" (from the other agents) | "caller" (given)
     default_tokens: int = 3  # forecast length, in tokens, of a request without num_tokens
     precision: str = "fp32"  # network arithmetic: "fp32", or "bf16" (weights cast once; AMX matmuls on x86)
-    compile: bool = False  # torch.compile the denoiser (inductor; compiled at load, minutes on 2 cores)
+    compile: bool = False  # torch.compile the denoiser (inductor; compiled at load, so every start is slower)
     # torch.compile the BRS lookup of guidance's by-hand gradient (table decoding; model.reach.compiled_gradient):
-    # one graph for every token count and batch, compiled at load (about a minute on 2 cores).
+    # one graph for every token count and batch, compiled at load (so every start is slower).
     compile_guidance: bool = False
     default_draw: int = 0  # samples drawn for a request without `draw` (0: its num_samples)
     selection: str = "none"  # how representatives of the draw are chosen (SELECTIONS; "none": k-medoids)
     final_tokens: str = "threshold"  # last step: round the expected bits, or "sample" each code (FINAL_TOKENS)
-    # Std of the start noise A_K (1: the model's prior N(0, I)): a sampler temperature. Chosen on the val split
-    # (scripts/select_sampler_setting.py), never on a test scene.
+    # Std of the start noise A_K (1: the model's prior N(0, I)): a sampler temperature. Choose it on a val
+    # split, never on a test scene.
     noise_scale: float = 1.0
     # What draws the samples (GENERATORS): "set" needs a bundle with a set generator (reachcast
     # attach-set-generator), which then draws every unguided request's samples; it cannot guide, so a request
     # with guidance_scale > 0 still gets the guided policy (at noise_scale).
     generator: str = "policy"
     # Beam of the closed-loop search that turns the set generator's draws into tokens (encode_beam is
-    # /v1/encode's): 4 gave the minADE of 16 at a third of the time (scripts/results/set_generator/).
+    # /v1/encode's): a narrow beam suffices, since a draw is already a plausible future and the search only
+    # has to find its nearest tokens, and every draw pays for the beam.
     set_beam: int = 4
     set_noise_scale: float = 1.0  # std of the set generator's noise z (1: as it was trained)
     # Each set-generator draw is made, with probability 1/2, in the mirrored world (y -> -y) and mirrored back:

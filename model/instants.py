@@ -1,4 +1,4 @@
-"""Test instants as a tracker would send them (DESIGN §5): one request per instant of a recording.
+"""Test instants as a tracker would send them: one request per instant of a recording.
 
 At step ``t`` a tracker sees every pedestrian present at ``t``, each with its track so far; it sends
 them all in one request, the short tracks too (down to ``min_history`` points; a track still shorter

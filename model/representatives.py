@@ -29,11 +29,11 @@ Methods (every one deterministic: the same drawn samples, so the same seed, give
   replaced by the sample that lowers the objective most, if any does (a pass changes each at most once;
   at most SWAP_PASSES passes, fewer once a pass changes nothing). The greedy build fixes its first picks
   before it knows the rest; the swaps undo the worst of those early choices. It chooses the same or a
-  lower objective than greedy-ade-fde, at about 1.5 times its cost (scripts/results/set_generator/swap_val/).
+  lower objective than greedy-ade-fde, for the cost of the passes.
 
 Each has a "-feasible" variant that chooses among the samples the reachable sets call feasible: a sample
 the guidance could not bring into its reachable set is a poor one to return, and the plain methods'
-spread reaches exactly those outliers (scripts/results/selection.md).
+spread reaches exactly those outliers.
 """
 
 from __future__ import annotations

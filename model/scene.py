@@ -50,7 +50,7 @@ def neighbor_context(histories: list[np.ndarray], n_sectors: int, radius: float,
     """Social context (T_i, n_sectors) of every agent, from the other agents of the same scene.
 
     The same as ``sector_context(h_i, headings(h_i), aligned_others(histories, i))`` for each agent, computed
-    for all pairs at once (a scene of 64 agents took 14 ms agent by agent).
+    for all pairs at once: agent by agent, a crowded scene would cost one pass per agent.
     """
     a = len(histories)
     if a == 1 or n_sectors == 0:

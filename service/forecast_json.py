@@ -1,7 +1,7 @@
 """The /v1/forecast response body, serialised straight from the model's numpy arrays.
 
-``ndarray.tolist()`` makes a Python float per number and ``json.dumps`` then walks them one by one:
-about 97 ms for a 64-agent x 20-sample response (service.md). orjson reads the arrays' buffers
+``ndarray.tolist()`` makes a Python float per number and ``json.dumps`` then walks them one by one, which
+dominates the response time of a large forecast. orjson reads the arrays' buffers
 directly (``OPT_SERIALIZE_NUMPY``) and writes the same shortest round-trip decimals as ``repr``.
 The schema stays ForecastResponse's (API.md); the tests check every body against it.
 """
