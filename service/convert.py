@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from model.info import ModelInfo
+from model.requests import SceneRequest
 from service.errors import Loc, field_error, invalid
 from service.resample import ResampleError, resample_track
 from service.schemas import AgentIn, DecodeRequest, EncodeRequest, ForecastRequest
@@ -35,19 +36,6 @@ class Spec(ModelInfo):
         known = {f.name: getattr(info, f.name) for f in fields(ModelInfo)}
         return cls(**known, max_agents=max_agents, max_samples=max_samples, max_draw=max_draw,
                    max_encode_tokens=max_encode_tokens)
-
-
-@dataclass(frozen=True)
-class ForecastInput:
-    """What ``SceneRequest`` needs, validated; the route builds the request from it."""
-
-    histories: list[np.ndarray]
-    contexts: list[np.ndarray] | None
-    num_samples: int
-    num_tokens: int
-    guidance_scale: float
-    seed: int
-    draw: int = 0  # samples drawn per agent (>= num_samples); 0: num_samples
 
 
 class _Errors(list):
@@ -117,8 +105,21 @@ def _agent(errs: _Errors, i: int, agent: AgentIn, spec: Spec) -> tuple[np.ndarra
     return history, context
 
 
-def forecast_input(req: ForecastRequest, spec: Spec, seed: int) -> ForecastInput:
-    """Validate a forecast request against the model; raises a 422 ``ProblemError``."""
+def _engine(errs: _Errors, req: ForecastRequest, spec: Spec, guidance: float) -> str:
+    """The engine that answers ``req`` (``ModelInfo.resolve_engine``), or "" after recording why there is none."""
+    # Guidance on a model without reachable sets is already the guidance_scale's error, not the engine's.
+    try:
+        return spec.resolve_engine(req.engine, guidance if spec.has_reach else 0.0)
+    except ValueError as exc:
+        errs.add(["body", "engine"], str(exc))
+        return ""
+
+
+def forecast_input(req: ForecastRequest, spec: Spec, seed: int) -> SceneRequest:
+    """The model's request for a forecast request, validated against the model; raises a 422 ``ProblemError``.
+
+    ``seed``: the request's seed, or the one the service drew for it; the engine is the one that answers it.
+    """
     errs = _Errors()
     if len(req.agents) > spec.max_agents:
         errs.add(["body", "agents"], f"has {len(req.agents)} agents; at most max_agents={spec.max_agents}")
@@ -129,6 +130,8 @@ def forecast_input(req: ForecastRequest, spec: Spec, seed: int) -> ForecastInput
         errs.add(["body", "draw"], f"must be in [num_samples={req.num_samples}, max_draw={spec.max_draw}]")
     if req.guidance_scale and not spec.has_reach:
         errs.add(["body", "guidance_scale"], "must be 0 or null: this model has no reachable sets to guide with")
+    guidance = float(spec.default_guidance_scale if req.guidance_scale is None else req.guidance_scale)
+    engine = _engine(errs, req, spec, guidance)
     num_tokens = spec.default_tokens if req.num_tokens is None else req.num_tokens
     if num_tokens > spec.max_tokens:
         errs.add(["body", "num_tokens"], f"must be <= max_tokens={spec.max_tokens}")
@@ -140,10 +143,10 @@ def forecast_input(req: ForecastRequest, spec: Spec, seed: int) -> ForecastInput
     errs.raise_any()  # the per-agent work below is bounded only once max_agents holds
     pairs = [_agent(errs, i, a, spec) for i, a in enumerate(req.agents)]
     errs.raise_any()
-    guidance = spec.default_guidance_scale if req.guidance_scale is None else req.guidance_scale
     contexts = [c for _, c in pairs] if spec.context_source == "caller" else None
-    return ForecastInput([h for h, _ in pairs], contexts, req.num_samples, num_tokens, float(guidance),
-                         seed % SEED_MODULUS, draw)
+    return SceneRequest(histories=[h for h, _ in pairs], num_samples=req.num_samples, num_tokens=num_tokens,
+                        guidance_scale=guidance, seed=seed % SEED_MODULUS, contexts=contexts, draw=draw,
+                        engine=engine)
 
 
 def _count(errs: _Errors, items: list, spec: Spec) -> None:
@@ -160,13 +163,6 @@ def _future_steps(errs: _Errors, loc: Loc, n: int, spec: Spec) -> None:
         errs.add(loc, f"has {n // c} chunks; at most {spec.max_encode_tokens}")
 
 
-# The encoding is a search over the codebook for the tokens whose decoded chain is nearest to the future
-# (the same encoding the policy's training targets came from); no context enters it, so rather than
-# validate context or neighbors and then drop them, the service refuses them.
-UNUSED_BY_ENCODE = ("is not used: encoding searches the codebook for the tokens whose decoding is nearest "
-                    "to the future, and no context enters that search; leave it out")
-
-
 def encode_inputs(req: EncodeRequest, spec: Spec) -> list[dict[str, Any]]:
     """Validated keyword arguments of one ``EncodeItem`` per request item."""
     errs = _Errors()
@@ -177,9 +173,6 @@ def encode_inputs(req: EncodeRequest, spec: Spec) -> list[dict[str, Any]]:
         history, future = _points(item.history), _points(item.future)
         _check_history(errs, [*loc, "history"], len(history), spec)
         _future_steps(errs, [*loc, "future"], len(future), spec)
-        for name in ("context", "neighbors"):
-            if getattr(item, name) is not None:
-                errs.add([*loc, name], UNUSED_BY_ENCODE)
         out.append({"history": _recent(history, spec)[0], "future": future})
     errs.raise_any()
     return out

@@ -32,7 +32,7 @@ from service.batcher import (
     QueueFull,
     Timing,
 )
-from service.convert import ForecastInput, Spec
+from service.convert import Spec
 from service.errors import ProblemError, field_error, invalid, overloaded
 from service.metrics import Metrics
 from service.schemas import LimitsOut, ModelInfoOut
@@ -72,9 +72,10 @@ class ModelService:
         n = max(self.spec.obs_steps, self.spec.min_history)
         history = np.stack([np.arange(n, dtype=np.float64) * self.spec.dt, np.zeros(n)], axis=1)
         ctx = [np.zeros((n, self.spec.context_dim))] if self.spec.context_source == "caller" else None
-        inp = ForecastInput([history], ctx, 2, self.spec.default_tokens, self.spec.default_guidance_scale, 0)
+        request = SceneRequest(histories=[history], num_samples=2, num_tokens=self.spec.default_tokens,
+                               guidance_scale=self.spec.default_guidance_scale, seed=0, contexts=ctx)
         if self.settings.warmup:
-            await self.forecast(inp)
+            await self.forecast(request)
         self.ready = True
         logger.info("warm-up done; ready")
 
@@ -89,15 +90,12 @@ class ModelService:
         limits = LimitsOut(**{name: getattr(self.settings, name) for name in LimitsOut.model_fields})
         return ModelInfoOut(**self.model_info.as_dict(), limits=limits)
 
-    async def forecast(self, inp: ForecastInput, cancel: CancelToken | None = None,
+    async def forecast(self, request: SceneRequest, cancel: CancelToken | None = None,
                        timeout_s: float | None = None) -> tuple[SceneForecast, Timing]:
         """``cancel``: dropped unanswered once it is cancelled; ``timeout_s``: a deadline shorter than the
         service's (a gRPC caller's own), never a longer one."""
-        request = SceneRequest(histories=inp.histories, num_samples=inp.num_samples,
-                               num_tokens=inp.num_tokens, guidance_scale=inp.guidance_scale,
-                               seed=inp.seed, contexts=inp.contexts, draw=inp.draw)
         batcher = self._batcher()
-        submitted = batcher.submit(request, len(inp.histories), self._timeout(timeout_s), cancel)
+        submitted = batcher.submit(request, len(request.histories), self._timeout(timeout_s), cancel)
         result, timing = await self._guarded(submitted)
         _check_finite(result.trajectories, *([] if result.feasibility is None else [result.feasibility]))
         return result, timing

@@ -29,6 +29,9 @@ _DESCRIPTIONS = {
 }
 
 
+MIN_TIMED_HISTORY = 2  # points of a history with timestamps: one alone spans no time
+
+
 def _errors_for(path: str, method: str) -> list[str]:
     codes = ["500"]
     if path.startswith("/v1/"):
@@ -58,13 +61,42 @@ def _constrain(schemas: dict[str, Any], spec: Spec) -> None:
     props["ForecastRequest"]["num_samples"]["maximum"] = spec.max_samples
     props["ForecastRequest"]["draw"]["anyOf"][0]["maximum"] = spec.max_draw
     props["ForecastRequest"]["num_tokens"]["anyOf"][0]["maximum"] = spec.max_tokens
-    for name in ("AgentIn", "EncodeItemIn", "DecodeItemIn"):
+    props["ForecastRequest"]["engine"]["anyOf"][0]["enum"] = list(spec.engines)
+    for name in ("EncodeItemIn", "DecodeItemIn"):
         props[name]["history"]["minItems"] = spec.min_history
+    _constrain_history(schemas["AgentIn"], spec)
     for name in ("EncodeRequest", "DecodeRequest"):
         props[name]["items"]["maxItems"] = spec.max_agents
     tokens = props["DecodeItemIn"]["tokens"]
     tokens["maxItems"] = spec.max_encode_tokens
     tokens["items"]["maximum"] = spec.codebook_size - 1
+    future = props["EncodeItemIn"]["future"]
+    future["minItems"], future["maxItems"] = spec.chunk_steps, spec.chunk_steps * spec.max_encode_tokens
+    _constrain_context(schemas["AgentIn"], spec)
+
+
+def _constrain_history(agent: dict[str, Any], spec: Spec) -> None:
+    """An agent's history: min_history points, or with timestamps two or more that span min_history on the dt
+    grid (the span is a rule JSON Schema cannot state)."""
+    fewest = min(MIN_TIMED_HISTORY, spec.min_history)
+    agent["properties"]["history"]["minItems"] = fewest
+    if spec.min_history > fewest:
+        agent["if"] = {"properties": {"timestamps": {"type": "array"}}, "required": ["timestamps"]}
+        agent["else"] = {"properties": {"history": {"minItems": spec.min_history}}}
+
+
+def _constrain_context(agent: dict[str, Any], spec: Spec) -> None:
+    """An agent's ``context`` as the loaded model takes it: required, with context_dim values per row, when
+    its context_source is "caller"; null only otherwise."""
+    context = agent["properties"]["context"]
+    labels = {key: context[key] for key in ("title", "description") if key in context}
+    if spec.context_source != "caller":
+        agent["properties"]["context"] = {"type": "null", **labels}
+        return
+    rows = next(variant for variant in context["anyOf"] if variant.get("type") == "array")
+    rows["items"]["minItems"] = rows["items"]["maxItems"] = spec.context_dim
+    agent["properties"]["context"] = {**rows, **labels}
+    agent["required"] = [*agent.get("required", []), "context"]
 
 
 def build_openapi(app: FastAPI) -> dict[str, Any]:

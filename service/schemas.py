@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, StrictBool, StrictFloat, model_validator
+from pydantic_core import PydanticCustomError
 
 from model.info import ModelInfo
 from service.dataclass_models import response_model_of
@@ -29,16 +30,35 @@ def _json_number(value: Any) -> Any:
     return value
 
 
+def json_int(**bounds: int) -> Any:
+    """An integer that must be a JSON number, within ``bounds`` (``ge``, ``le``)."""
+    # The bounds come before the validator: after it, pydantic checks them but leaves them out of the JSON
+    # Schema ("ge" instead of "minimum"), and clients and fuzzers would not know them.
+    return Annotated[int, Field(**bounds), BeforeValidator(_json_number)]
+
+
+def _refused(value: Any) -> None:
+    if value is not None:
+        raise PydanticCustomError("unused_by_encode", UNUSED_BY_ENCODE)
+
+
+# The encoding is a search over the codebook for the tokens whose decoded chain is nearest to the future
+# (the same encoding the policy's training targets came from); no context enters it, so rather than
+# validate context or neighbors and then drop them, the service refuses them, and the schema says so.
+UNUSED_BY_ENCODE = ("is not used: encoding searches the codebook for the tokens whose decoding is nearest "
+                    "to the future, and no context enters that search; leave it out")
+Refused = Annotated[None, BeforeValidator(_refused)]
+
 # Every request list stops at its first bad element (fail_fast): otherwise a 2 MB body of a million bad
 # numbers makes a million pydantic errors, which took 15 s and 1.3 GB before the first 50 were kept.
 # Numbers must be JSON numbers (not strings or booleans); ints are accepted as floats.
-JsonInt = Annotated[int, BeforeValidator(_json_number)]
+JsonInt = json_int()
 Coord = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
 Point = Annotated[list[Coord], Field(min_length=2, max_length=2, fail_fast=True, description="[x, y] in meters")]
 Track = Annotated[list[Point], Field(min_length=1, fail_fast=True, description="points oldest first, dt apart")]
 Feature = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
 Time = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-TIME_LIMIT, le=TIME_LIMIT)]
-Token = Annotated[JsonInt, Field(ge=0, description="in [0, codebook_size)")]
+Token = Annotated[json_int(ge=0), Field(description="in [0, codebook_size)")]
 Row = Annotated[list[Feature], Field(fail_fast=True)]
 Rows = Annotated[list[Row], Field(fail_fast=True)]
 Times = Annotated[list[Time], Field(fail_fast=True)]
@@ -69,14 +89,13 @@ class AgentIn(_Request):
 
 class ForecastRequest(_Request):
     agents: Annotated[list[AgentIn], Field(min_length=1, fail_fast=True, description="1 .. limits.max_agents")]
-    num_samples: Annotated[JsonInt, Field(ge=1, description="1 .. limits.max_samples")] = 20
-    num_tokens: Annotated[JsonInt | None, Field(
-        ge=1, description="1 .. max_tokens; null: default_tokens")] = None
+    num_samples: Annotated[json_int(ge=1), Field(description="1 .. limits.max_samples")] = 20
+    num_tokens: Annotated[json_int(ge=1) | None, Field(description="1 .. max_tokens; null: default_tokens")] = None
     guidance_scale: Annotated[StrictFloat | None, Field(
         ge=0, le=GUIDANCE_LIMIT, allow_inf_nan=False,
         description="0 turns guidance off; null: default_guidance_scale")] = None
-    draw: Annotated[JsonInt | None, Field(
-        ge=1, description="num_samples .. limits.max_draw: draw this many samples and return num_samples "
+    draw: Annotated[json_int(ge=1) | None, Field(
+        description="num_samples .. limits.max_draw: draw this many samples and return num_samples "
         "representatives of them; null: num_samples")] = None
     engine: Annotated[str | None, Field(
         description='one of GET /v1/model\'s "engines": it alone then draws the samples, and guidance_scale > 0 '
@@ -87,21 +106,13 @@ class ForecastRequest(_Request):
     return_tokens: StrictBool = True
 
 
-class NeighborIn(_Request):
-    history: Track
-    future: Track
-
-
-Neighbors = Annotated[list[NeighborIn], Field(fail_fast=True)]
-
-
 class EncodeItemIn(_Request):
     history: Annotated[Track, Field(description=">= min_history points: the starting state")]
     future: Annotated[Track, Field(description="k * chunk_steps points after the history, dt apart")]
-    context: Annotated[Rows | None, Field(
-        description="refused (422): the encoding is a codebook search that no context enters")] = None
-    neighbors: Annotated[Neighbors | None, Field(
-        description="refused (422): the encoding is a codebook search that no context enters")] = None
+    context: Annotated[Refused, Field(
+        description="null only (422 otherwise): the encoding is a codebook search that no context enters")] = None
+    neighbors: Annotated[Refused, Field(
+        description="null only (422 otherwise): the encoding is a codebook search that no context enters")] = None
 
 
 class EncodeRequest(_Request):

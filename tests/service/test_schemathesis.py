@@ -1,8 +1,9 @@
-"""Property-based fuzzing of the live server from its own /openapi.json (schemathesis, <= 175 cases).
+"""Property-based fuzzing of the live server, with the shipped bundle, from its own /openapi.json (schemathesis).
 
-Checks: no 5xx, documented status codes, content types and headers, and responses that match their
-schemas. ``positive_data_acceptance`` is left out: some rules of API.md (unique ids, increasing
-timestamps, futures in whole chunks) cannot be written in JSON Schema, so schema-valid bodies may get 422.
+Every check (``--checks all``) on schema-valid and schema-invalid requests (``--mode all``): no 5xx, documented
+status codes, content types and headers, responses that match their schemas, schema-invalid requests refused,
+and schema-valid ones accepted. The one exception is a 422 for a rule JSON Schema cannot state (unique ids,
+increasing timestamps, futures in whole chunks, ...): ``schemathesis_hooks`` names each, and docs/API.md lists them.
 """
 
 import os
@@ -15,9 +16,11 @@ import pytest
 
 from service.settings import Settings
 from tests.live_server import LiveServer
+from tests.service.schemathesis_hooks import UNSTATABLE
 
 pytest.importorskip("schemathesis")
-EXAMPLES_PER_OPERATION = 25  # 7 operations: at most 175 generated cases
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLES_PER_OPERATION = 30  # 8 operations, coverage and fuzzing: about 500 cases
 
 
 def schemathesis_command() -> str:
@@ -28,15 +31,21 @@ def schemathesis_command() -> str:
     return found
 
 
-def test_fuzz_openapi(tiny_checkpoint, tmp_path):
+def test_fuzz_openapi(tmp_path):
     command = schemathesis_command()
-    with LiveServer(Settings(checkpoint=str(tiny_checkpoint), max_samples=32, max_agents=16)) as live:
-        argv = [command, "run", f"{live.url}/openapi.json", "--checks", "all",
-                "--exclude-checks", "positive_data_acceptance", "--phases", "fuzzing",
+    with LiveServer(Settings(max_samples=32, max_agents=16, max_wait_ms=1)) as live:
+        argv = [command, "run", f"{live.url}/openapi.json", "--checks", "all", "--mode", "all",
                 "-n", str(EXAMPLES_PER_OPERATION), "--seed", "1", "-w", "1", "--no-color",
-                "--generation-database", "none", "--suppress-health-check", "all",
-                "--request-timeout", "60"]
-        env = {**os.environ, "SCHEMATHESIS_HOOKS": ""}
-        run = subprocess.run(argv, capture_output=True, text=True, timeout=300, cwd=tmp_path, env=env)
+                "--generation-database", "none", "--suppress-health-check", "all", "--request-timeout", "60"]
+        env = {**os.environ, "SCHEMATHESIS_HOOKS": "tests.service.schemathesis_hooks",
+               "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+        run = subprocess.run(argv, capture_output=True, text=True, timeout=600, cwd=tmp_path, env=env)
     assert run.returncode == 0, run.stdout[-6000:] + run.stderr[-2000:]
-    assert "passed" in run.stdout
+    assert "No issues found" in run.stdout, run.stdout[-3000:]
+
+
+def test_every_rule_the_schema_cannot_state_is_documented():
+    listed = (ROOT / "docs" / "API.md").read_text(encoding="utf-8").split("### Rules the schema cannot state")[1]
+    listed = listed.split("\n#")[0]
+    for rule in UNSTATABLE:
+        assert f"- {rule}" in listed, rule
