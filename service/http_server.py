@@ -13,7 +13,7 @@ sets no deadline on a head or body that trickles in, and its ``limit_concurrency
   connection can sit without a request.
 
 ``ReachcastServer`` stops accepting as soon as SIGTERM/SIGINT arrives (uvicorn notices the signal on its
-next 0.1 s tick); requests in flight still finish within ``timeout_graceful_shutdown``.
+next tick); requests in flight still finish within ``timeout_graceful_shutdown``.
 """
 
 from __future__ import annotations

@@ -66,7 +66,7 @@ async def forecast_json(body: ForecastRequest, svc: ModelService, cancel: Cancel
     seed = draw_seed() if body.seed is None else body.seed
     result, timing = await svc.forecast(forecast_input(body, svc.spec, seed), cancel)
     spec = svc.spec
-    # Every response the tests get is checked against the OpenAPI schema (service.testing.SchemaCheck).
+    # Every response the live-server tests get is checked against the OpenAPI schema (SchemaCheck in tests/).
     return forecast_body(model_version=spec.version, dt=spec.dt, seed=seed,
                          ids=[agent.id for agent in body.agents], result=result, return_tokens=body.return_tokens,
                          has_feasibility=spec.has_reach, queue_ms=timing.queue_ms, compute_ms=timing.compute_ms)

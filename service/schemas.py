@@ -1,4 +1,4 @@
-"""Request and response models of API version 1 (see shared/API.md).
+"""Request and response models of API version 1 (docs/API.md).
 
 Only the checks that do not depend on the loaded model live here (types, finiteness, coordinate bounds,
 list shapes); the model-dependent ones (min_history, context_dim, codebook_size, limits) are in
@@ -17,7 +17,7 @@ from service.dataclass_models import response_model_of
 
 COORD_LIMIT = 1e6  # meters; API.md rejects coordinates whose absolute value is above this
 TIME_LIMIT = 1e10  # seconds; covers Unix times and keeps time spans finite
-GUIDANCE_LIMIT = 1e3  # far above useful scales; above ~3.4e38 the model's float32 tensors overflowed (a 500)
+GUIDANCE_LIMIT = 1e3  # far above useful scales, and far below what overflows the model's float32 tensors
 MAX_UNKNOWN_KEYS = 50  # unknown keys named per object; the rest are dropped before validation
 
 
@@ -49,8 +49,8 @@ UNUSED_BY_ENCODE = ("is not used: encoding searches the codebook for the tokens 
                     "to the future, and no context enters that search; leave it out")
 Refused = Annotated[None, BeforeValidator(_refused)]
 
-# Every request list stops at its first bad element (fail_fast): otherwise a 2 MB body of a million bad
-# numbers makes a million pydantic errors, which took 15 s and 1.3 GB before the first 50 were kept.
+# Every request list stops at its first bad element (fail_fast): otherwise a body full of bad numbers makes
+# one pydantic error per number, seconds of work and gigabytes of memory before the first 50 are kept.
 # Numbers must be JSON numbers (not strings or booleans); ints are accepted as floats.
 JsonInt = json_int()
 Coord = Annotated[StrictFloat, Field(allow_inf_nan=False, ge=-COORD_LIMIT, le=COORD_LIMIT)]
@@ -70,7 +70,7 @@ class _Request(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _few_unknown_keys(cls, data: Any) -> Any:
-        # Each unknown key is an error; 150k of them in one body took 1.9 s and 150 MB to report.
+        # Each unknown key is an error, and reporting a body's worth of them costs seconds and much memory.
         # The first MAX_UNKNOWN_KEYS still get their 422, so a typo is named as before.
         if not isinstance(data, dict) or len(data) <= len(cls.model_fields) + MAX_UNKNOWN_KEYS:
             return data
