@@ -129,12 +129,15 @@ def encode_search(history: np.ndarray, future: np.ndarray, table: np.ndarray, ge
     seqs = np.zeros((n, 0), np.int64)
     # |target - code|^2 = |target|^2 - 2 target.code + |code|^2: one matrix product instead of a
     # (rows, codebook, c, 2) difference array (several times faster for the many rows of a forecast's draws).
-    flat = table.reshape(len(table), -1)
+    flat = torch.from_numpy(np.ascontiguousarray(table.reshape(len(table), -1)))
     code_sq = (flat ** 2).sum(1)
     for j in range(future.shape[1] // c):
         target = normalise_chunk(future[item, j * c:(j + 1) * c], origin, heading, scale).reshape(len(item), -1)
-        sq = np.maximum((target ** 2).sum(1)[:, None] - 2.0 * target @ flat.T + code_sq[None], 0.0)
-        err = cost[:, None] + sq * scale[:, None] ** 2
+        # In place, in torch: the (rows, codebook) arrays of a forecast's draws are its largest temporaries.
+        t = torch.from_numpy(target)
+        sq = (t ** 2).sum(1)[:, None] - 2.0 * (t @ flat.T)
+        sq.add_(code_sq[None]).clamp_(min=0.0)
+        err = sq.mul_(torch.from_numpy(scale ** 2)[:, None]).add_(torch.from_numpy(cost)[:, None]).numpy()
         rows, toks = _best_per_item(err, item, n, beam)
         item, cost = item[rows], err[rows, toks]
         seqs = np.concatenate([seqs[rows], toks[:, None]], 1)
@@ -154,8 +157,9 @@ def _best_per_item(err: np.ndarray, item: np.ndarray, n: int, beam: int) -> tupl
     """
     rows_per_item = err.shape[0] // n
     width = min(beam, err.shape[1])
-    top = np.argpartition(err, width - 1, axis=1)[:, :width] if width < err.shape[1] else \
-        np.tile(np.arange(err.shape[1]), (err.shape[0], 1))
+    # torch's top-k, sorted cheapest first: a partial selection that numpy's argpartition does several times slower.
+    top = torch.topk(torch.from_numpy(err), width, dim=1, largest=False, sorted=True).indices.numpy() \
+        if width < err.shape[1] else np.tile(np.arange(err.shape[1]), (err.shape[0], 1))
     cand_cost = np.take_along_axis(err, top, 1).reshape(n, rows_per_item * width)
     keep = min(beam, cand_cost.shape[1])
     pick = np.argsort(cand_cost, axis=1, kind="stable")[:, :keep]  # (n, keep), cheapest first
