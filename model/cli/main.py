@@ -1,4 +1,4 @@
-"""The model's commands of the ``reachcast`` console script: train, eval, data, brs, set-inference,
+"""The model's commands of the ``reachcast`` console script: train, build, eval, data, brs, set-inference,
 attach-set-generator, upgrade-checkpoint, train-baseline.
 
 The console script itself is ``service.cli:main``, which adds ``serve`` and ``serve-ray``: model/ never imports
@@ -166,6 +166,9 @@ def build_parser(*more_commands: Callable[[argparse._SubParsersAction], object])
     parser = argparse.ArgumentParser(prog="reachcast", description="reachcast: human trajectory forecasting")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_train(sub)
+    from model.cli.build import add_build_parser
+
+    add_build_parser(sub)
     from model.cli.eval import add_eval_parser
 
     add_eval_parser(sub)

@@ -31,6 +31,9 @@ OWN = {
                             "share of the training windows whose history is truncated at random"),
 }
 RESIDUALS = ("steps", "meters")  # speed_scaled True / False
+# The options of train it reads besides its own (dests); --out, --data-dir, --scene and --quiet too.
+READS = ("seed", "batch_size", "max_batches", "val_stride", "train_context", "augment_copies", "augment_scale",
+         "ema_decay", "weight_decay", "synthetic_recordings", "threads")
 
 
 def _defaults() -> dict:
