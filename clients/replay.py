@@ -14,7 +14,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, TextIO
+from typing import Any, Literal, TextIO
 
 import numpy as np
 
@@ -67,12 +67,18 @@ class _Progress:
 
 
 async def replay(base_url: str, frames: Frames, *, fps: float, speed: float = 1.0, out: TextIO | None = None,
-                 progress: TextIO | None = sys.stderr, api_key: str | None = None,
+                 progress: TextIO | None | Literal["stderr"] = "stderr", api_key: str | None = None,
                  **options: Any) -> ReplayStats:
-    """Stream ``frames`` (frame number, {id: (x, y)}) and collect the forecasts; see the module doc."""
+    """Stream ``frames`` (frame number, {id: (x, y)}) and collect the forecasts; see the module doc.
+
+    ``progress``: where the live status line goes ("stderr": the ``sys.stderr`` of the moment; None: nowhere).
+    ``options``: the session's hello (``clients.stream.ReachcastStream``: the forecast options, engine included,
+    and ``track_timeout_s``).
+    """
     stats = ReplayStats()
     sent_at: dict[float, float] = {}
-    bar = _Progress(progress, len(frames))
+    # sys.stderr is looked up now, not when the module was imported: it may have been replaced since.
+    bar = _Progress(sys.stderr if progress == "stderr" else progress, len(frames))
     last_t = frames[-1][0] / fps if frames else None
     async with ReachcastStream(base_url, api_key=api_key, **options) as stream:
         receiver = asyncio.create_task(_receive(stream, stats, sent_at, last_t, out, bar))
