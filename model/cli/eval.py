@@ -112,10 +112,10 @@ def run_eval(args: argparse.Namespace) -> int:
     from model.forecaster import load_forecaster
 
     fc = load_forecaster(args.checkpoint)  # ours or a baseline's
-    if args.ddim_steps is not None:
-        if not hasattr(fc, "ddim_steps"):
-            raise ValueError("--ddim-steps applies to reachcast checkpoints only")
-        fc.ddim_steps = args.ddim_steps or None
+    if args.ddim_steps is not None:  # a sampler of the policy's: checked as the bundle's inference config is
+        if "policy" not in fc.engines:
+            raise ValueError("--ddim-steps applies to checkpoints with the diffusion policy only")
+        fc = fc.with_inference(sampler="ddim" if args.ddim_steps else "ddpm", steps=args.ddim_steps)
     spec = EvalSpec(future_steps=args.future_steps, num_samples=args.num_samples, seed=args.seed,
                     guidance_scale=args.guidance_scale, max_instants=args.max_instants, draw=args.draw)
     scenes = SCENES if args.scene == "all" else (args.scene,)
