@@ -233,7 +233,7 @@ def _summary(metrics: dict) -> dict:
 
 
 def build_tiny_checkpoint(out: str | Path, seed: int = 0, denoiser: str = "transformer") -> Path:
-    """A tiny, fast model on synthetic walkers, for tests and smoke runs (about half a minute on 2 cores)."""
+    """A tiny, fast model on synthetic walkers, for tests and smoke runs."""
     job = TrainJob(
         out=Path(out), data_dir=None,
         codec=CodecConfig(codebook_size=64, code_dim=32, top_codebook_size=16, hidden=64),

@@ -45,7 +45,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--d-model", type=int, default=pc.d_model, help="width of the history encoding and transformer")
     p.add_argument("--n-layers", type=int, default=pc.n_layers, help="transformer denoiser blocks")
     p.add_argument("--prediction", choices=("codes", "sample", "epsilon"), default=pc.prediction,
-                   help="denoiser output: codes (code logits; measured best), sample (clean bits) or epsilon")
+                   help="denoiser output: codes (code logits), sample (clean bits) or epsilon")
     p.add_argument("--history-dropout", type=share, default=pc.history_dropout,
                    help="share of the policy's training windows whose history is truncated at random (down to "
                    "min_history), so that it serves short tracks; the benchmark scores full histories")
