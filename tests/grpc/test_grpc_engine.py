@@ -4,6 +4,7 @@ the Stream's hello choose one and get what HTTP gets, and a bad choice is INVALI
 from __future__ import annotations
 
 import asyncio
+from types import SimpleNamespace
 
 import grpc
 import httpx
@@ -24,25 +25,11 @@ OPTIONS = {"num_samples": 3, "num_tokens": 2, "seed": 7}
 
 @pytest.fixture(scope="module")
 def shipped():
-    with LiveServer(Settings(checkpoint=str(DEFAULT_CHECKPOINT), max_wait_ms=5), grpc_port=0) as server:
-        yield server
-
-
-@pytest.fixture(scope="module")
-def http(shipped):
-    with ReachcastClient(shipped.url, retries=0) as client:
-        yield client
-
-
-@pytest.fixture(scope="module")
-def rpc(shipped):
-    with GrpcClient(shipped.grpc_target, retries=0) as client:
-        yield client
-
-
-@pytest.fixture(scope="module")
-def info(http):
-    return http.model()
+    """The live server (HTTP and gRPC) with the shipped bundle, a client of each protocol, and its model info."""
+    settings = Settings(checkpoint=str(DEFAULT_CHECKPOINT), max_wait_ms=5)
+    with LiveServer(settings, grpc_port=0) as server, ReachcastClient(server.url, retries=0) as http, \
+            GrpcClient(server.grpc_target, retries=0) as rpc:
+        yield SimpleNamespace(server=server, http=http, rpc=rpc, info=http.model())
 
 
 def walk(i: int, n: int = 8) -> list[list[float]]:
@@ -56,15 +43,16 @@ def tokens(result) -> list:
     return [f.tokens.tolist() for f in result.forecasts]
 
 
-def test_model_info_lists_the_engines_as_http_does(rpc, info):
-    got = rpc.model()
+def test_model_info_lists_the_engines_as_http_does(shipped):
+    got, info = shipped.rpc.model(), shipped.info
     assert {k: got[k] for k in ("engines", "default_engine", "guidable_engines")} == {
         "engines": ["policy", "set"], "default_engine": "set", "guidable_engines": ["policy"]}
     assert {k: info[k] for k in ("engines", "default_engine", "guidable_engines")} == {
         k: got[k] for k in ("engines", "default_engine", "guidable_engines")}
 
 
-def test_each_engine_over_grpc_gives_what_http_gives(rpc, http, info):
+def test_each_engine_over_grpc_gives_what_http_gives(shipped):
+    rpc, http, info = shipped.rpc, shipped.http, shipped.info
     answers = {}
     for engine in [*info["engines"], None]:
         over_grpc = rpc.forecast(AGENTS, engine=engine, **OPTIONS)
@@ -78,21 +66,22 @@ def test_each_engine_over_grpc_gives_what_http_gives(rpc, http, info):
     assert answers["policy"] != answers["set"]  # the engine really is another model
 
 
-def test_a_guided_request_naming_no_engine_goes_to_a_guidable_one(rpc, info):
+def test_a_guided_request_naming_no_engine_goes_to_a_guidable_one(shipped):
+    rpc, info = shipped.rpc, shipped.info
     guided = {**OPTIONS, "guidance_scale": 1.0}
     assert info["default_engine"] not in info["guidable_engines"]
     chosen = rpc.forecast(AGENTS, **guided)
     assert tokens(chosen) == tokens(rpc.forecast(AGENTS, engine=info["guidable_engines"][0], **guided))
 
 
-def test_the_async_client_takes_engine(shipped, rpc):
+def test_the_async_client_takes_engine(shipped):
     async def run():
-        async with AsyncGrpcClient(shipped.grpc_target, retries=0) as client:
+        async with AsyncGrpcClient(shipped.server.grpc_target, retries=0) as client:
             return await asyncio.gather(*(client.forecast(AGENTS, engine=e, **OPTIONS) for e in ("policy", "set")))
 
     policy, generated = asyncio.run(asyncio.wait_for(run(), 120))
-    assert tokens(policy) == tokens(rpc.forecast(AGENTS, engine="policy", **OPTIONS))
-    assert tokens(generated) == tokens(rpc.forecast(AGENTS, engine="set", **OPTIONS)) != tokens(policy)
+    assert tokens(policy) == tokens(shipped.rpc.forecast(AGENTS, engine="policy", **OPTIONS))
+    assert tokens(generated) == tokens(shipped.rpc.forecast(AGENTS, engine="set", **OPTIONS)) != tokens(policy)
 
 
 BAD_ENGINES = {"unknown engine": {"engine": "nope"}, "empty engine": {"engine": ""},
@@ -100,15 +89,15 @@ BAD_ENGINES = {"unknown engine": {"engine": "nope"}, "empty engine": {"engine": 
 
 
 @pytest.mark.parametrize("name", BAD_ENGINES)
-def test_a_bad_engine_is_invalid_argument_naming_engine_as_http_does(shipped, rpc, name):
+def test_a_bad_engine_is_invalid_argument_naming_engine_as_http_does(shipped, name):
     options = {**OPTIONS, **BAD_ENGINES[name]}
     with pytest.raises(GrpcApiError) as caught:
-        rpc.forecast(AGENTS, **options)
+        shipped.rpc.forecast(AGENTS, **options)
     err = caught.value
     assert err.code == grpc.StatusCode.INVALID_ARGUMENT and err.status == 422
     assert [e["field"] for e in err.errors] == ["engine"] and err.message.startswith("engine: ")
     body = {"agents": AGENTS, **options}
-    answer = httpx.post(shipped.url + "/v1/forecast", json=body, timeout=60)
+    answer = httpx.post(shipped.server.url + "/v1/forecast", json=body, timeout=60)
     assert answer.status_code == 422, answer.text
     assert [(e["loc"], e["msg"]) for e in answer.json()["errors"]] == [(e["loc"], e["msg"]) for e in err.errors]
     assert err.errors[0]["loc"] == ["body", "engine"]
@@ -116,7 +105,7 @@ def test_a_bad_engine_is_invalid_argument_naming_engine_as_http_does(shipped, rp
 
 def test_the_wire_names_engine_in_the_bad_request_details(shipped):
     """As a client in another language sees it, with a bare stub."""
-    with grpc.insecure_channel(shipped.grpc_target) as channel:
+    with grpc.insecure_channel(shipped.server.grpc_target) as channel:
         with pytest.raises(grpc.RpcError) as caught:
             pb_grpc.ReachcastStub(channel).Forecast(forecast_message(AGENTS, engine="nope", num_samples=2),
                                                     timeout=60)
@@ -148,11 +137,11 @@ def stream_last_forecast(target: str, hello: dict, frames: list[tuple[float, dic
 
 
 @pytest.mark.parametrize("engine", ["policy", "set"])
-def test_the_stream_hello_engine_draws_every_forecast_of_the_session(shipped, http, info, engine):
-    dt = info["dt"]
+def test_the_stream_hello_engine_draws_every_forecast_of_the_session(shipped, engine):
+    http, dt = shipped.http, shipped.info["dt"]
     frames = [(round(dt * k, 6), {"a": tuple(point)}) for k, point in enumerate(walk(0))]
     hello = {"num_samples": 3, "num_tokens": 2, "seed": 5, "engine": engine}
-    streamed = stream_last_forecast(shipped.grpc_target, hello, frames)
+    streamed = stream_last_forecast(shipped.server.grpc_target, hello, frames)
     history = {"id": "a", "history": [list(agents["a"]) for _, agents in frames],
                "timestamps": [t for t, _ in frames]}
     posted = http.forecast([history], **hello)
@@ -163,7 +152,7 @@ def test_the_stream_hello_engine_draws_every_forecast_of_the_session(shipped, ht
 
 @pytest.mark.parametrize("name", BAD_ENGINES)
 def test_a_bad_hello_engine_is_an_in_band_error_naming_it(shipped, name):
-    session = GrpcSession(shipped.grpc_target)
+    session = GrpcSession(shipped.server.grpc_target)
     try:
         session.send({"type": "hello", "num_samples": 2, **BAD_ENGINES[name]})
         error = session.recv()
