@@ -15,7 +15,6 @@ Writes ``scripts/results/draw.json`` and ``draw.md``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform
@@ -55,9 +54,7 @@ def main() -> int:
     if min(args.draws) < K:
         p.error(f"--draws must be >= {K}")
     torch.set_num_threads(args.threads)
-    fc = load_forecaster(args.checkpoint)
-    if args.selection:
-        fc.inference = dataclasses.replace(fc.inference, selection=args.selection)
+    fc = load_forecaster(args.checkpoint, **({"selection": args.selection} if args.selection else {}))
     scale = fc.info.default_guidance_scale
     load = os.getloadavg()[0]  # other jobs on the cores: absolute times compare only at the same load
     started = time.time()
