@@ -2,6 +2,8 @@
 
 import ast
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
 from clients.proto import reachcast_pb2 as pb
@@ -60,6 +62,28 @@ def test_clients_never_import_service_or_model():
     for path in paths:
         bad = {m for m in imported_modules(path) if m.split(".")[0] in ("service", "model")}
         assert not bad, f"{path.relative_to(REPO)} imports {bad}"
+
+
+BLOCK_SERVICE_AND_MODEL = """
+import importlib, pkgutil, sys
+
+class Absent:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("service", "model"):
+            raise ModuleNotFoundError(f"No module named {name!r} (absent in this test)")
+
+sys.meta_path.insert(0, Absent())
+import clients
+for module in pkgutil.walk_packages(clients.__path__, "clients."):
+    importlib.import_module(module.name)
+print("imported")
+"""
+
+
+def test_every_client_module_imports_with_service_and_model_absent():
+    run = subprocess.run([sys.executable, "-c", BLOCK_SERVICE_AND_MODEL], cwd=REPO, capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == "imported", run.stderr
 
 
 def test_the_import_finder_sees_every_kind_of_import():
