@@ -60,6 +60,9 @@ ERROR_DOMAIN = "reachcast.dev"
 # The status details travel base64-encoded in one trailing header, and gRPC clients refuse metadata over 8 KiB
 # by default: the field violations get at most this many bytes (about 50 typical ones, the HTTP cap too).
 DETAILS_BUDGET = 4000
+# A message can quote the caller's bad value (an unknown engine name, say): cut it so that the status message
+# and each violation fit those headers, however long the value was.
+MAX_TEXT_CHARS = 1000
 Metadata = tuple[tuple[str, str | bytes], ...]
 
 
@@ -78,19 +81,23 @@ def _code(exc: ProblemError) -> grpc.StatusCode:
     return grpc.StatusCode.INTERNAL
 
 
+def _clip(text: str) -> str:
+    return text if len(text) <= MAX_TEXT_CHARS else text[:MAX_TEXT_CHARS - 1] + "…"
+
+
 def _message(exc: ProblemError) -> str:
     if not exc.errors:
-        return exc.detail
+        return _clip(exc.detail)
     # The HTTP detail names the first field HTTP-style; say it with the protobuf path instead.
     first = exc.errors[0]
-    return f"{field_path(first['loc'])}: {first['msg']}{exc.more()}"
+    return f"{field_path(first['loc'])}: {_clip(first['msg'])}{exc.more()}"
 
 
 def _violations(errors: list[dict[str, Any]]) -> list[Any]:
     """FieldViolations for the errors, as many as fit ``DETAILS_BUDGET`` bytes (always the first one)."""
     out, size = [], 0
     for e in errors:
-        v = error_details_pb2.BadRequest.FieldViolation(field=field_path(e["loc"]), description=e["msg"])
+        v = error_details_pb2.BadRequest.FieldViolation(field=field_path(e["loc"]), description=_clip(e["msg"]))
         size += v.ByteSize() + 3  # + the field's tag and length
         if out and size > DETAILS_BUDGET:
             break

@@ -16,6 +16,7 @@ from clients.client import ReachcastClient
 from clients.grpc_client import AsyncGrpcClient, GrpcApiError, GrpcClient, forecast_message
 from clients.proto import reachcast_pb2_grpc as pb_grpc
 from model.forecaster import DEFAULT_CHECKPOINT
+from service.grpc_server import MAX_TEXT_CHARS
 from service.settings import Settings
 from tests.grpc.test_grpc_stream import GrpcSession
 from tests.live_server import LiveServer
@@ -101,6 +102,17 @@ def test_a_bad_engine_is_invalid_argument_naming_engine_as_http_does(shipped, na
     assert answer.status_code == 422, answer.text
     assert [(e["loc"], e["msg"]) for e in answer.json()["errors"]] == [(e["loc"], e["msg"]) for e in err.errors]
     assert err.errors[0]["loc"] == ["body", "engine"]
+
+
+def test_a_long_unknown_engine_is_quoted_cut_to_fit_the_status(shipped):
+    # The error quotes the name it got; uncut, 20 000 characters would overflow gRPC's metadata limit and
+    # reach the client as a different error.
+    with pytest.raises(GrpcApiError) as caught:
+        shipped.rpc.forecast(AGENTS, engine="x" * 20_000, **OPTIONS)
+    err = caught.value
+    assert err.code == grpc.StatusCode.INVALID_ARGUMENT and [e["field"] for e in err.errors] == ["engine"]
+    assert err.errors[0]["msg"].endswith("\u2026") and len(err.errors[0]["msg"]) == MAX_TEXT_CHARS
+    assert len(err.message) < MAX_TEXT_CHARS + 100
 
 
 def test_the_wire_names_engine_in_the_bad_request_details(shipped):
