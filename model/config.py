@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-from model.representatives import SELECTIONS as REPRESENTATIVE_SELECTIONS
+from model.representatives import ALL_METHODS as REPRESENTATIVE_METHODS
 
 T = TypeVar("T")
 
@@ -196,7 +196,7 @@ INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scal
 GENERATORS = ("policy", "set")
 # How representatives are chosen when a request draws more than it returns (model.representatives); "none",
 # the value of bundles written before there was a choice, means the first method, k-medoids.
-SELECTIONS = ("none", *REPRESENTATIVE_SELECTIONS)
+SELECTIONS = ("none", *REPRESENTATIVE_METHODS)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from model.engines.base import DrawBatch, Draws, Engine
 from model.engines.policy import DEFAULT_OPTIONS, PolicyOptions
 from model.engines.registry import Loaded, build_parts, load_checkpoint
 from model.info import ModelInfo, bundle_info
-from model.representatives import choose, select, selection_method
+from model.representatives import choose, method_named, select
 from model.requests import (
     EncodeItem,
     EncodeResult,
@@ -82,7 +82,7 @@ class Forecaster:
         self.code_table, self.reach, self.geo = parts.code_table, parts.reach, parts.geo
         self.data_cfg = loaded.data_cfg
         self.checkpoint_sha256 = loaded.identity  # the bundle's identity: its manifest and every file
-        self.representatives = selection_method(self.inference.selection)
+        self.representatives = method_named(self.inference.selection)
         self.info = self._info()
 
     @classmethod

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from model.config import DataConfig, InferenceConfig
-from model.representatives import selection_method
+from model.representatives import method_named
 
 
 def doc(text: str) -> dict[str, str]:
@@ -130,7 +130,7 @@ def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: In
         default_tokens=inference.default_tokens, codebook_size=codebook_size, context_dim=data_cfg.context_dim,
         context_source=inference.context_source, denoiser=denoiser, diffusion_steps=diffusion_steps,
         default_guidance_scale=inference.default_guidance_scale if guided_default else 0.0,
-        reachable_sets=reachable_sets(reach), selection=selection_method(inference.selection),
+        reachable_sets=reachable_sets(reach), selection=method_named(inference.selection),
         default_draw=inference.default_draw, precision=precision, metrics=dict(manifest.get("metrics", {})),
         generator=inference.generator if kind == "reachcast" else kind, engines=tuple(engines),
         default_engine=default_engine, guidable_engines=tuple(guidable_engines) if reach is not None else ())

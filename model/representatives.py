@@ -2,7 +2,7 @@
 
 Best-of-K metrics reward K forecasts that cover the modes of the distribution; K i.i.d. samples
 waste some of the K on near-duplicates of the likeliest mode. Drawing M >> K and keeping K medoids
-of the M trajectories covers more of it (MoRE clusters 1000 samples to 20). The selection looks only
+of the M trajectories covers more of it (MoRE clusters 1000 samples to 20). The choice looks only
 at the drawn samples, never at a ground truth, and every representative is one of the drawn samples
 (so its trajectory is still ``decode(history, its tokens)``).
 
@@ -41,11 +41,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-SELECTION = "k-medoids"  # the method's name in GET /v1/model
+DEFAULT_METHOD = "k-medoids"  # the method of a bundle that names none ("none"), as GET /v1/model names it
 # how K are chosen from a set of samples
 METHODS = ("k-medoids", "k-means", "k-means-endpoint", "greedy-ade", "greedy-ade-fde", "swap-ade-fde")
 FEASIBLE_SUFFIX = "-feasible"  # the same method on the samples the reachable sets call feasible
-SELECTIONS = METHODS + tuple(m + FEASIBLE_SUFFIX for m in METHODS)
+ALL_METHODS = METHODS + tuple(m + FEASIBLE_SUFFIX for m in METHODS)
 FEASIBLE = 0.5  # a sample counts as feasible at or above this reachability feasibility
 MAX_ITERATIONS = 10  # k-medoids rounds at most; they settle in 2-4 on forecasts
 LLOYD_ROUNDS = 20  # k-means rounds at most
@@ -54,13 +54,13 @@ KMEANS_SEED = 0  # the k-means++ generator's seed: a fixed one keeps the selecti
 ADE_FDE = ("greedy-ade-fde", "swap-ade-fde")  # the methods whose objective takes both minima
 
 
-def selection_method(selection: str) -> str:
-    """The method an ``InferenceConfig.selection`` names ("none", from older bundles: k-medoids)."""
-    if selection == "none":
-        return SELECTION
-    if selection not in SELECTIONS:
-        raise ValueError(f"unknown selection {selection!r}; expected one of {SELECTIONS}")
-    return selection
+def method_named(setting: str) -> str:
+    """The method a bundle's ``InferenceConfig.selection`` names ("none", from older bundles: k-medoids)."""
+    if setting == "none":
+        return DEFAULT_METHOD
+    if setting not in ALL_METHODS:
+        raise ValueError(f"unknown representatives method {setting!r}; expected one of {ALL_METHODS}")
+    return setting
 
 
 def _steps(traj: np.ndarray, method: str) -> torch.Tensor:
@@ -221,19 +221,19 @@ def _chosen(traj: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarr
     return _k_means(_steps(traj, method)[0].numpy(), k)
 
 
-def representatives(traj: np.ndarray, k: int, method: str = SELECTION,
+def representatives(traj: np.ndarray, k: int, method: str = DEFAULT_METHOD,
                     feasibility: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Indices (K,) of K representatives of trajectories (M, T, 2) and their weights (K,).
 
     A weight is the share of the M samples nearest to that representative; the weights sum to 1 and
     come in decreasing order (ties keep the order of selection). With M == K every sample is its own
-    representative, in the drawn order, with weight 1/K. ``method`` is one of SELECTIONS: a "-feasible"
+    representative, in the drawn order, with weight 1/K. ``method`` is one of ALL_METHODS: a "-feasible"
     one chooses among the samples whose ``feasibility`` (M,) is at least FEASIBLE when K of them are (else
     among all, as does a model without reachable sets), and weighs by all M.
     """
     m = len(traj)
-    if method not in SELECTIONS:
-        raise ValueError(f"unknown selection {method!r}; expected one of {SELECTIONS}")
+    if method not in ALL_METHODS:
+        raise ValueError(f"unknown selection {method!r}; expected one of {ALL_METHODS}")
     if not 1 <= k <= m:
         raise ValueError(f"cannot choose {k} representatives of {m} samples")
     if k == m:
@@ -251,7 +251,7 @@ def representatives(traj: np.ndarray, k: int, method: str = SELECTION,
 
 
 def choose(traj: np.ndarray, feasibility: np.ndarray | None, k: int,
-           method: str = SELECTION) -> tuple[np.ndarray, np.ndarray]:
+           method: str = DEFAULT_METHOD) -> tuple[np.ndarray, np.ndarray]:
     """Indices (A, K) of every agent's representatives among trajectories (A, M, T, 2) and their weights (A, K);
     feasibility (A, M), or None without reachable sets."""
     picks = [representatives(t, k, method, None if feasibility is None else feasibility[a])
@@ -260,7 +260,7 @@ def choose(traj: np.ndarray, feasibility: np.ndarray | None, k: int,
 
 
 def select(traj: np.ndarray, tokens: np.ndarray, feasibility: np.ndarray | None, k: int,
-           method: str = SELECTION) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+           method: str = DEFAULT_METHOD) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
     """Representatives of every agent: inputs (A, M, T, 2), (A, M, tau), (A, M) or None (no reachable sets);
     outputs with K for M, plus the weights (A, K)."""
     idx, weights = choose(traj, feasibility, k, method)

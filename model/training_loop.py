@@ -46,8 +46,8 @@ class FitPlan:
     ema_decay: float = 0.0  # EMA of the weights, validated and kept instead of the last step's (0: off)
     lr_schedule: str = "cosine"  # per epoch, after the warm-up: "cosine" (to 0 at the last epoch) or "constant"
     lr_warmup_epochs: int = 0  # linear warm-up of the learning rate
-    select_by: str = "val_loss"  # the validation metric (lower is better) whose best epoch is kept
-    patience: int = 0  # stop after this many epochs without a better ``select_by`` (0: never)
+    epoch_metric: str = "val_loss"  # the validation metric (lower is better) whose best epoch is kept
+    patience: int = 0  # stop after this many epochs without a better ``epoch_metric`` (0: never)
 
 
 @dataclass(frozen=True)
@@ -147,7 +147,7 @@ def fit(model: nn.Module, train: Split, val: Split, plan: FitPlan, min_history: 
     data, e.g. noisy histories); it must not use the loop's generator, so that None changes nothing.
 
     ``validate(m)`` gives an epoch's validation metrics of ``m`` (the EMA copy when ``plan.ema_decay``),
-    a dict that names ``plan.select_by``; by default ``{"val_loss": validation_loss(m, val, plan.seed)}``.
+    a dict that names ``plan.epoch_metric``; by default ``{"val_loss": validation_loss(m, val, plan.seed)}``.
     The caller seeds torch (``model.loss`` draws from its global generator) before building the model, so
     that the seed fixes the initial weights too.
     """
@@ -170,12 +170,12 @@ def fit(model: nn.Module, train: Split, val: Split, plan: FitPlan, min_history: 
                            None if ema is None else lambda: ema.update_parameters(model))
         sched.step()
         metrics = validate(kept)
-        if plan.select_by not in metrics:
-            raise ValueError(f"select_by {plan.select_by!r} is none of the validation metrics {sorted(metrics)}")
+        if plan.epoch_metric not in metrics:
+            raise ValueError(f"epoch_metric {plan.epoch_metric!r} is none of the validation metrics {sorted(metrics)}")
         record = {"epoch": epoch, "loss": float(loss.detach()), **metrics, "seconds": round(time.time() - t0, 2)}
         history.append(record)
-        bar.set_postfix(loss=f"{record['loss']:.4f}", val=f"{record[plan.select_by]:.4f}")
-        if best is None or record[plan.select_by] < best[plan.select_by]:
+        bar.set_postfix(loss=f"{record['loss']:.4f}", val=f"{record[plan.epoch_metric]:.4f}")
+        if best is None or record[plan.epoch_metric] < best[plan.epoch_metric]:
             best, best_state, stale = record, copy.deepcopy(kept.state_dict()), 0
         else:
             stale += 1

@@ -33,8 +33,8 @@ KIND = "diffusion-bc"
 
 # Diffusion-BC's guidance plan, written into the inference config of every checkpoint train-baseline makes:
 # the gradient at the clean estimate on the last 5 steps (as ours), with the gain that makes scale 1 its tuned
-# strength, as guide_gain = 90 does for ours. Chosen by the sweep in scripts/results/guidance_dbc.md (hotel
-# fold: Algorithm 1's provisional plan did not help at any scale). Older checkpoints keep the plan they had.
+# strength, as guide_gain does for ours (Algorithm 1's provisional plan did not help it at any scale; see
+# scripts/NOTES.md). Older checkpoints keep the plan they had.
 GUIDANCE_PLAN = {"guide_point": "pred_x0", "guide_last_steps": 5, "guide_gain": 10.0}
 
 

@@ -1,6 +1,6 @@
 """Baseline checkpoints: the conventions of ``model.bundle`` (manifest.json + safetensors, no pickle).
 
-The manifest carries ``"kind"`` (``model.loading`` dispatches on it), the frozen configs under
+The manifest carries ``"kind"`` (``model.engines.registry`` loads by it), the frozen configs under
 ``configs`` (``data``, the model's, ``codec`` where one is used, ``reach`` when the reachable sets are
 copied in), provenance, metrics and ``train_seconds``. ``weights.safetensors`` holds each module's
 state under its prefix (``model.``, ``codec.``); ``reach.safetensors`` the reachable sets.

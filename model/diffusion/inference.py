@@ -32,9 +32,8 @@ def bucket_rows(n: int) -> int:
     ``EXACT_ROWS``, else the smallest of 2**e * {1, 1.25, 1.5, 1.75} that holds them (at most 25% more rows).
 
     Why: oneDNN keeps a JIT kernel (and its memory) for every matrix shape it meets in bf16, and does not
-    give that memory back. Row counts straight from the requests made the process grow without bound
-    (+650 MB after 300 random batches on the shipped model, scripts/results/reliability.md); a few dozen
-    buckets bound it.
+    give that memory back. Row counts straight from the requests made the process grow without bound; a
+    few dozen buckets bound it.
     """
     if n <= EXACT_ROWS:
         return n
@@ -54,7 +53,7 @@ def native_bf16() -> bool:
     """True where this CPU has oneDNN's bf16 matrix kernels (AVX-512 with bf16 or AMX; oneDNN's own test).
 
     Elsewhere (AVX2-only CPUs, e.g. many AMD EPYC and older Xeons) torch multiplies bf16 matrices on a
-    reference path: measured 1.3 GFLOP/s against 43 for fp32 on a 2-core AMD EPYC, 2026-12-18.
+    reference path, far slower than fp32.
     """
     return torch.backends.mkldnn.is_available() and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
@@ -63,8 +62,8 @@ def runnable_precision(precision: str, native: bool | None = None) -> str:
     """The precision a bundle's ``precision`` runs at on this CPU: ``fp32`` for ``bf16`` without native bf16
     kernels (``native``: None asks ``native_bf16``), else itself. ValueError for an unknown precision.
 
-    Why fp32 and not bf16 anyway: without the kernels bf16 is several times slower than fp32 (a 1-agent
-    forecast 3x, 8 agents 6x), and fp32 is the network bf16 was checked against (speed_parity.md).
+    Why fp32 and not bf16 anyway: without the kernels bf16 is several times slower than fp32, and fp32 is
+    the network bf16 was checked against.
     """
     precision_dtype(precision)
     if precision == "bf16" and not (native_bf16() if native is None else native):

@@ -47,7 +47,7 @@ def policy_plan(tc: TrainConfig) -> FitPlan:
     """The policy's training plan from its ``TrainConfig``."""
     return FitPlan(tc.policy_epochs, tc.policy_lr, tc.weight_decay, tc.batch_size, tc.max_batches_per_epoch, tc.seed,
                    ema_decay=tc.ema_decay, lr_schedule=tc.lr_schedule, lr_warmup_epochs=tc.lr_warmup_epochs,
-                   select_by=tc.epoch_metric, patience=tc.patience)
+                   epoch_metric=tc.epoch_metric, patience=tc.patience)
 
 
 def _validate(model: ActionPolicy, val: Split, val_set: ValSet | None, table: np.ndarray, geo: ChunkGeometry,

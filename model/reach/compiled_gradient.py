@@ -1,7 +1,7 @@
 """Guidance's feasibility gradient through ``torch.compile``: the bundle setting ``compile_guidance``.
 
 At one agent the eager by-hand gradient is hundreds of small ops per guided step, and the BRS lookup with
-its derivatives (``feasibility_points_gradient``) is about two thirds of the step's time (speed_notes.md).
+its derivatives (``feasibility_points_gradient``) is most of the step's time.
 That part has no Python loop over tokens or rows, so inductor fuses it into one graph, with dynamic shapes,
 that serves every token count and batch size: it is compiled once per runtime, when the Forecaster loads
 (before ``/readyz``), never on a request. The chunk chain and the bits <-> codes relaxation around it loop
@@ -10,7 +10,7 @@ over tokens and stay eager.
 The fused kernels reorder the arithmetic, so values agree to float rounding. The gradient of a state that
 lies on its target's heading line (``ly`` = 0 up to rounding, every k = 1 state of a straight walk) sits on
 the mirrored grid's kink, where either side is a valid subgradient and rounding picks one; the sampled
-tokens agree with eager's all but rarely (tests/model/test_compiled_gradient.py, speed_notes.md).
+tokens agree with eager's all but rarely (tests/model/test_compiled_gradient.py).
 """
 
 from __future__ import annotations

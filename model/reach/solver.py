@@ -27,8 +27,7 @@ covers every target: the target sits at the origin with heading 0 and speed v0.
    31 x 16 x 9 x 20 (x, y >= 0, v, theta) nodes = 5.36 M values, 10.7 MB as float16. Cells: 0.056 m
    (v_max 1, k = 1) to 0.41 m (v_max 3, k = 4) in position, v_max/8 in speed, 18 deg in heading.
    Tolerances: r = 0.3 m; along 0.3 / 0.5 / 0.75 m/s (v_max 1 / 2 / 3); across >= 0.3 m/s and
-   >= v0 * 0.63 rad (36 deg, two heading cells). Build: 138 s (single-threaded, measured on the
-   loaded 2-core sandbox); time, size and float16 sign flips are in ``scripts/results/reachability.md``.
+   >= v0 * 0.63 rad (36 deg, two heading cells). The build runs once, offline (``reachcast brs``).
 """
 
 from __future__ import annotations
@@ -188,8 +187,8 @@ def _min_over_controls(coeffs: np.ndarray, coords: np.ndarray) -> np.ndarray:
 def to_float16(values: np.ndarray) -> np.ndarray:
     """float16 copy that keeps every node on its side of the boundary (V <= 0 is inside).
 
-    A plain cast sends |V| below ~3e-8 to 0, and a tiny positive V would turn inside (measured on
-    the default cache: 4 of 5.4 M nodes). Values within 1e-4 m of 0 are snapped to -1e-4 (inside)
+    A plain cast sends |V| below ~3e-8 to 0, and a tiny positive V would turn inside. Values within
+    1e-4 m of 0 are snapped to -1e-4 (inside)
     or +1e-4 (outside), a shift far below any grid cell.
     """
     v = np.asarray(values, dtype=np.float32)

@@ -12,7 +12,7 @@ from tests.live_server import LiveServer
 
 @pytest.fixture(scope="package")
 def live(tiny_checkpoint):
-    # REACHCAST_DEMO_CHECKPOINT (say, model/weights/default) makes the README's picture show a real model.
+    # REACHCAST_DEMO_CHECKPOINT (say, model/weights/default) makes the picture in docs/results.md show a real model.
     checkpoint = os.environ.get("REACHCAST_DEMO_CHECKPOINT") or str(tiny_checkpoint)
     with LiveServer(Settings(checkpoint=checkpoint, max_wait_ms=5)) as server:
         yield server

@@ -2,7 +2,7 @@
 
 The browser test saves its screenshot under the test's tmp folder, or where REACHCAST_DEMO_PNG says:
 ``REACHCAST_DEMO_PNG=scripts/results/demo.png REACHCAST_DEMO_CHECKPOINT=model/weights/default
-python -m pytest tests/demo`` refreshes the README's picture.
+python -m pytest tests/demo`` refreshes the picture in docs/results.md.
 Where Chromium is missing it is skipped, saying so (``.ci/run`` installs it).
 """
 

@@ -167,7 +167,7 @@ def test_manifests_and_loading(dbc_path, ar_path, codec_bundle, dbc, ar, tmp_pat
         assert fc.info.checkpoint_sha256 == json.loads((path / "manifest.json").read_text())["bundle_sha256"]
     gt = np.stack([h[-1] + (h[-1] - h[-2]) * np.arange(1, 13)[:, None] for h in _histories(3, 4, 1.0)])
     assert dbc.feasibility(_histories(3, 4, 1.0), gt).shape == (3,)
-    with pytest.raises(ValueError, match="holds no policy"):  # no kind: our model, and this bundle has no policy
+    with pytest.raises(CheckpointError, match="holds no policy"):  # no kind: our model, and this bundle has no policy
         load_forecaster(codec_bundle)
     m = json.loads((ar_path / "manifest.json").read_text())
     (tmp_path / "odd").mkdir()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from model.forecaster import SceneRequest
-from model.representatives import FEASIBLE, METHODS, SELECTIONS, distances, representatives
+from model.representatives import ALL_METHODS, FEASIBLE, METHODS, distances, representatives
 
 
 def _two_modes(n_left, n_right, seed=0):
@@ -16,7 +16,7 @@ def _two_modes(n_left, n_right, seed=0):
     return np.stack(trajs)
 
 
-@pytest.mark.parametrize("method", SELECTIONS)
+@pytest.mark.parametrize("method", ALL_METHODS)
 def test_weights_are_cluster_shares_in_decreasing_order(method):
     traj = _two_modes(30, 10)
     idx, w = representatives(traj, 2, method)
@@ -35,7 +35,7 @@ def test_representatives_are_drawn_samples_that_cover_the_modes(method):
     assert again[0].tolist() == idx.tolist() and again[1].tolist() == w.tolist()
 
 
-@pytest.mark.parametrize("method", SELECTIONS)
+@pytest.mark.parametrize("method", ALL_METHODS)
 def test_draw_equal_to_k_keeps_every_sample_in_order(method):
     traj = _two_modes(3, 2)
     idx, w = representatives(traj, 5, method)

@@ -22,7 +22,7 @@ from model.fitting import FitConfig
 from model.forecaster import Forecaster, SceneRequest, load_forecaster
 from model.frames import agent_frame, to_frame
 from model.metrics import constant_velocity, min_ade_fde
-from model.representatives import choose, selection_method
+from model.representatives import choose, method_named
 from model.scene import scene_features
 from model.set_generator import (
     RESIDUAL_SCALE,
@@ -171,13 +171,13 @@ def test_representatives_are_chosen_among_the_continuous_draws_and_only_they_are
     hist = _histories(3, 4)
     req = SceneRequest(hist, 4, 3, 0.0, 8, draw=30)
     out = forecaster.forecast([req])[0]
-    model, geo = forecaster.set_generator, forecaster.geo
+    model, geo = forecaster.set_generators[0], forecaster.geo
     z = set_noise(torch.Generator().manual_seed(8), 3, 30, model.cfg.noise_dim, forecaster.inference.set_noise_scale)
     feats = torch.as_tensor(scene_features(hist, None, forecaster.context_source, forecaster.data_cfg,
                                            geo.min_step), dtype=torch.float32)
     draws = draw_world(model, feats, z, hist, 12, geo.min_step)  # (3, 30, 12, 2)
     feas = forecaster.feasibility([h for h in hist for _ in range(30)], draws.reshape(90, 12, 2)).reshape(3, 30)
-    idx, weights = choose(draws, feas, 4, selection_method(forecaster.inference.selection))
+    idx, weights = choose(draws, feas, 4, method_named(forecaster.inference.selection))
     np.testing.assert_allclose(out.weights, weights)
     for a in range(3):
         chosen = draws[a, idx[a]]  # (4, 12, 2)

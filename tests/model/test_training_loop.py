@@ -71,7 +71,7 @@ def test_the_kept_epoch_is_the_best_by_the_selection_metric(splits):
         states.append(copy.deepcopy(model.state_dict()))
         return {"val_loss": validation_loss(model, splits[1], PLAN.seed), "val_score": scripted[len(states) - 1]}
 
-    model, result = _fit(splits, validate, epochs=4, select_by="val_score")
+    model, result = _fit(splits, validate, epochs=4, epoch_metric="val_score")
     assert result.best["epoch"] == 1 and result.validation()["val_score"] == 1.0
     assert [h["val_score"] for h in result.history] == scripted
     kept = model.state_dict()
@@ -80,5 +80,5 @@ def test_the_kept_epoch_is_the_best_by_the_selection_metric(splits):
     _, by_loss = _fit(splits, epochs=4, lr=3e-2)
     losses = [h["val_loss"] for h in by_loss.history]
     assert by_loss.best["epoch"] == losses.index(min(losses))
-    with pytest.raises(ValueError, match="select_by"):
-        _fit(splits, select_by="val_min_ade")
+    with pytest.raises(ValueError, match="epoch_metric"):
+        _fit(splits, epoch_metric="val_min_ade")

@@ -128,7 +128,7 @@ def _dependency_calls(dependant):
 
 def test_no_request_runs_on_the_thread_pool():
     # FastAPI runs a plain-def endpoint or dependency on its thread pool: two thread hops per call, each a
-    # wait for the scheduler on a busy machine (scripts/results/service.md, 2026-12-15, late evening).
+    # wait for the scheduler on a busy machine.
     from fastapi.dependencies.utils import get_dependant
     from fastapi.routing import APIRoute
 
