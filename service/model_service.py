@@ -72,10 +72,14 @@ class ModelService:
         n = max(self.spec.obs_steps, self.spec.min_history)
         history = np.stack([np.arange(n, dtype=np.float64) * self.spec.dt, np.zeros(n)], axis=1)
         ctx = [np.zeros((n, self.spec.context_dim))] if self.spec.context_source == "caller" else None
-        request = SceneRequest(histories=[history], num_samples=2, num_tokens=self.spec.default_tokens,
-                               guidance_scale=self.spec.default_guidance_scale, seed=0, contexts=ctx)
+        # Every engine once (guided where it can be), so that no engine's first request pays for its first call.
+        engines = dict.fromkeys([self.spec.default_engine, *self.spec.engines])
+        requests = [SceneRequest(histories=[history], num_samples=2, num_tokens=self.spec.default_tokens,
+                                 guidance_scale=1.0 if e in self.spec.guidable_engines else 0.0, seed=0,
+                                 contexts=ctx, engine=e) for e in engines]
         if self.settings.warmup:
-            await self.forecast(request)
+            for request in requests:
+                await self.forecast(request)
         self.ready = True
         logger.info("warm-up done; ready")
 

@@ -98,6 +98,7 @@ class ForecastRequest(_Request):
         description="num_samples .. limits.max_draw: draw this many samples and return num_samples "
         "representatives of them; null: num_samples")] = None
     engine: Annotated[str | None, Field(
+        max_length=64,  # an engine's name is short; a longer one is refused without echoing it whole
         description='one of GET /v1/model\'s "engines": it alone then draws the samples, and guidance_scale > 0 '
         "with an engine that cannot be guided is a 422; null: default_engine, except that a request with "
         "guidance_scale > 0 goes to a guidable engine when the default cannot be guided")] = None

@@ -17,7 +17,6 @@ from model.diffusion.sampler import GuidancePlan, SampleNoise, reverse_sample
 from model.engines.base import DrawBatch, Draws
 
 logger = logging.getLogger("reachcast.model")
-_fallen_back: set[str] = set()  # precisions this CPU cannot run, already said once per process
 
 
 @dataclass(frozen=True)
@@ -52,8 +51,7 @@ class PolicyEngine:
 
     def _network(self) -> InferencePolicy:
         wanted = self.inference.precision
-        if self.precision != wanted and wanted not in _fallen_back:
-            _fallen_back.add(wanted)
+        if self.precision != wanted:  # said by every engine built so, as the forecaster it serves is new
             logger.warning("this CPU has no bf16 matrix kernels (oneDNN: no AVX-512 bf16 or AMX): the bundle's "
                            "precision %s runs as %s, the network it was checked against; bf16 would be several "
                            "times slower here", wanted, self.precision)

@@ -16,7 +16,7 @@ from clients.client import ReachcastClient
 from clients.grpc_client import AsyncGrpcClient, GrpcApiError, GrpcClient, forecast_message
 from clients.proto import reachcast_pb2_grpc as pb_grpc
 from model.forecaster import DEFAULT_CHECKPOINT
-from service.grpc_server import MAX_TEXT_CHARS
+from service.grpc_server import MAX_TEXT_CHARS, _clip
 from service.settings import Settings
 from tests.grpc.test_grpc_stream import GrpcSession
 from tests.live_server import LiveServer
@@ -104,15 +104,19 @@ def test_a_bad_engine_is_invalid_argument_naming_engine_as_http_does(shipped, na
     assert err.errors[0]["loc"] == ["body", "engine"]
 
 
-def test_a_long_unknown_engine_is_quoted_cut_to_fit_the_status(shipped):
-    # The error quotes the name it got; uncut, 20 000 characters would overflow gRPC's metadata limit and
-    # reach the client as a different error.
+def test_a_long_unknown_engine_is_refused_without_being_quoted_whole(shipped):
+    # Quoted whole, 20 000 characters would overflow gRPC's metadata limit and reach the client as another error.
     with pytest.raises(GrpcApiError) as caught:
         shipped.rpc.forecast(AGENTS, engine="x" * 20_000, **OPTIONS)
     err = caught.value
     assert err.code == grpc.StatusCode.INVALID_ARGUMENT and [e["field"] for e in err.errors] == ["engine"]
-    assert err.errors[0]["msg"].endswith("\u2026") and len(err.errors[0]["msg"]) == MAX_TEXT_CHARS
-    assert len(err.message) < MAX_TEXT_CHARS + 100
+    assert "64 characters" in err.errors[0]["msg"] and len(err.message) < MAX_TEXT_CHARS
+
+
+def test_status_texts_are_cut_to_fit_the_metadata():
+    assert _clip("y" * 5) == "y" * 5
+    cut = _clip("y" * 20_000)
+    assert len(cut) == MAX_TEXT_CHARS and cut.endswith("\u2026")
 
 
 def test_the_wire_names_engine_in_the_bad_request_details(shipped):

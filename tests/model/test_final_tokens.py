@@ -43,7 +43,7 @@ def test_final_uniforms_come_after_the_rest_of_the_noise():
 
 
 def test_the_last_step_draws_codes_from_the_denoisers_distribution(tiny_forecaster):
-    net = tiny_forecaster.network()
+    net = tiny_forecaster.engines["policy"].network
     cfg = net.cfg
     g = torch.Generator().manual_seed(1)
     rows, tau = 4, 3

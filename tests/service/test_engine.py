@@ -81,7 +81,8 @@ def test_guidance_on_an_engine_that_cannot_be_guided_is_a_422_naming_it(server):
 def test_the_schema_lists_the_engines(server, info):
     doc = httpx.get(server.url + "/openapi.json", timeout=30).json()
     engine = doc["components"]["schemas"]["ForecastRequest"]["properties"]["engine"]
-    assert {"type": "string", "enum": info["engines"]} in engine["anyOf"] and {"type": "null"} in engine["anyOf"]
+    named = [option for option in engine["anyOf"] if option.get("type") == "string"]
+    assert len(named) == 1 and named[0]["enum"] == info["engines"] and {"type": "null"} in engine["anyOf"]
 
 
 @pytest.mark.parametrize("engine", ["policy", "set"])
