@@ -149,6 +149,9 @@ def encode_search(history: np.ndarray, future: np.ndarray, table: np.ndarray, ge
     return seqs[first_of_item]
 
 
+SMALL_SEARCH = 32_768  # (rows x codebook) cost entries at most that numpy selects from faster than torch
+
+
 def _best_per_item(err: np.ndarray, item: np.ndarray, n: int, beam: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``beam`` cheapest (row, token) expansions of each item.
 
@@ -157,9 +160,12 @@ def _best_per_item(err: np.ndarray, item: np.ndarray, n: int, beam: int) -> tupl
     """
     rows_per_item = err.shape[0] // n
     width = min(beam, err.shape[1])
-    # torch's top-k, sorted cheapest first: a partial selection that numpy's argpartition does several times slower.
-    top = torch.topk(torch.from_numpy(err), width, dim=1, largest=False, sorted=True).indices.numpy() \
-        if width < err.shape[1] else np.tile(np.arange(err.shape[1]), (err.shape[0], 1))
+    if width >= err.shape[1]:
+        top = np.tile(np.arange(err.shape[1]), (err.shape[0], 1))
+    elif err.size > SMALL_SEARCH:  # torch's top-k: a partial selection numpy's argpartition does several times slower
+        top = torch.topk(torch.from_numpy(err), width, dim=1, largest=False, sorted=True).indices.numpy()
+    else:  # below it, a torch call costs more than the selection itself
+        top = np.argpartition(err, width - 1, axis=1)[:, :width]
     cand_cost = np.take_along_axis(err, top, 1).reshape(n, rows_per_item * width)
     keep = min(beam, cand_cost.shape[1])
     pick = np.argsort(cand_cost, axis=1, kind="stable")[:, :keep]  # (n, keep), cheapest first
