@@ -30,6 +30,7 @@ pyarrow, zarr, kornia, geopandas, opencv, bokeh, seaborn and matplotlib, and pin
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,6 +42,7 @@ FORMATS = ("trajnet", "csv", "timestamp")
 COLUMNS = {"trajnet": ("frame", "id", "x", "y"), "csv": ("frame", "id", "x", "y"), "timestamp": ("timestamp", "x", "y")}
 GAP_FACTOR = 1.5  # samples farther apart than this many usual intervals (and one step) are a gap
 EPS = 1e-9  # steps: grid times this close to a piece's ends are inside it
+NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")  # a decimal number, as a CSV row's frame is
 
 
 @dataclass(frozen=True)
@@ -204,7 +206,7 @@ def _layout(path: Path, lineno: int, fmt: str, fields: list[str]) -> _Layout:
     need = COLUMNS[fmt]
     if fmt == "trajnet":
         return _Layout({n: i for i, n in enumerate(need)}, (4,), False, "frame")
-    if fmt == "csv" and _is_number(fields[0]):
+    if fmt == "csv" and NUMBER.fullmatch(fields[0]):  # no header: the first line is already a row
         return _Layout({n: i for i, n in enumerate(need)}, (4, 5), False, "frame")  # frame,id,x,y[,type]
     names = [f.lower() for f in fields]
     missing = [n for n in need if n not in names]
@@ -235,9 +237,3 @@ def _parse_row(where: str, line: str, fields: list[str], layout: _Layout, index:
     rows.xy.append((x, y))
 
 
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
