@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -24,8 +25,11 @@ from model.bundle import BuildStep, LoadedModel, build_history, load_model
 from model.checkpoint import software_version
 from model.config import DataConfig, InferenceConfig, ReachConfig, TrainConfig, to_dict
 from model.data.windows import Windows
-from model.train import TrainJob, job_windows
+from model.train import TrainJob, job_recordings, job_windows, noisy_history_windows
 from model.training_loop import FitPlan, Split, fit
+
+# FitConfig fields added after checkpoints were written without them, and the value that is what those did.
+FIT_ADDED_KEYS: dict[str, Any] = {"augment_scale": 1.0, "history_noise_m": 0.0}
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,9 @@ class FitConfig:
     augment_copies: int = 0  # rotated (and half of them mirrored) copies of every training recording
     augment_scale: float = 1.0  # those copies' positions (so speeds) scaled log-uniformly in [1/s, s] (1: off)
     ema_decay: float = 0.0  # EMA of the weights, validated and saved instead of the last step (0: off)
+    # Std (m) of tracker noise added to every training history, drawn afresh each epoch (futures stay clean):
+    # the served histories come from real trackers, the training ones from smoothed annotations. 0: off.
+    history_noise_m: float = 0.0
 
     def __post_init__(self):
         problems = [f"{name} must be an integer >= {low}, got {getattr(self, name)!r}"
@@ -50,6 +57,9 @@ class FitConfig:
                     if not isinstance(getattr(self, name), int) or getattr(self, name) < low]
         if not (isinstance(self.lr, int | float) and math.isfinite(self.lr) and self.lr > 0):
             problems.append(f"lr must be a finite number > 0, got {self.lr!r}")
+        noise = self.history_noise_m
+        if not (isinstance(noise, int | float) and math.isfinite(noise) and noise >= 0):
+            problems.append(f"history_noise_m must be a finite number >= 0, got {noise!r}")
         if problems:
             raise ValueError("fit config: " + "; ".join(problems))
 
@@ -57,7 +67,8 @@ class FitConfig:
         """The ``TrainConfig`` that makes this job's windows; it checks the shared options when made."""
         return TrainConfig(seed=self.seed, val_stride=val_stride, train_context=self.train_context,
                            augment_copies=self.augment_copies, augment_scale=self.augment_scale,
-                           ema_decay=self.ema_decay, weight_decay=self.weight_decay)
+                           ema_decay=self.ema_decay, weight_decay=self.weight_decay,
+                           history_noise_m=self.history_noise_m)
 
     def plan(self) -> FitPlan:
         return FitPlan(self.epochs, self.lr, self.weight_decay, self.batch_size, self.max_batches_per_epoch, self.seed,
@@ -90,14 +101,18 @@ class Fitted(NamedTuple):
     reach: tuple[ReachConfig, dict[str, torch.Tensor]] | None
 
 
-# A network's trainer: (job, codec bundle, train windows, val windows) -> (metrics, configs, modules).
-Trainer = Callable[[Any, LoadedModel, Windows, Windows], tuple[dict, dict[str, Any], dict[str, nn.Module]]]
+# A network's trainer: (job, codec bundle, train windows, val windows, noisy draws of the train windows or None)
+# -> (metrics, configs, modules). The noisy draws come with the job's history_noise_m > 0; a trainer that cannot
+# use them refuses them.
+Trainer = Callable[[Any, LoadedModel, Windows, Windows, Callable[[np.random.Generator], Windows] | None],
+                   tuple[dict, dict[str, Any], dict[str, nn.Module]]]
 
 
 def fit_metrics(model: nn.Module, train: Split, val: Split, tc: FitConfig, min_history: int, desc: str,
-                progress: bool) -> dict:
-    """Train ``model`` in place (the epoch of lowest validation loss kept); returns its metrics."""
-    result = fit(model, train, val, tc.plan(), min_history, desc, progress)
+                progress: bool, refresh: Callable[[int], Split] | None = None) -> dict:
+    """Train ``model`` in place (the epoch of lowest validation loss kept); returns its metrics.
+    ``refresh(epoch)``: that epoch's training split instead of ``train`` (``model.training_loop.fit``)."""
+    result = fit(model, train, val, tc.plan(), min_history, desc, progress, refresh=refresh)
     return {"val_loss": result.best["val_loss"], "best_epoch": result.best["epoch"], "epochs": len(result.history),
             "epoch_seconds": result.epoch_seconds()}
 
@@ -109,13 +124,18 @@ def fit_over_codec(job: CodecBundleJob, kind: str, trainer: Trainer, inference_c
     source = load_model(job.codec_from)
     inference = dataclasses.replace(source.inference, **inference_changes)
     t0 = time.time()
-    _, _, train, val, provenance = job_windows(TrainJob(  # the policy windows, with the job's context
-        out=job.out, data_dir=job.data_dir, scene=job.scene, data=source.data_cfg, train=windows_config,
-        synthetic_recordings=job.synthetic_recordings, progress=job.progress))
+    windows_job = TrainJob(out=job.out, data_dir=job.data_dir, scene=job.scene, data=source.data_cfg,
+                           train=windows_config, synthetic_recordings=job.synthetic_recordings, progress=job.progress)
+    recordings = job_recordings(windows_job)
+    _, _, train, val, provenance = job_windows(windows_job, recordings)  # the policy windows, the job's context
     if not len(train) or not len(val):
         raise ValueError(f"no training or validation windows (train {len(train)}, val {len(val)})")
+    noisy = None
+    if job.train.history_noise_m > 0:
+        noisy = noisy_history_windows(recordings[0], train, source.data_cfg, job.train.train_context,
+                                      job.train.history_noise_m)
     torch.manual_seed(job.train.seed)  # before the network is built: the seed fixes its initial weights too
-    metrics, configs, modules = trainer(job, source, train, val)
+    metrics, configs, modules = trainer(job, source, train, val, noisy)
     metrics["train_seconds"] = round(time.time() - t0, 1)
     metrics["train_windows"] = len(train)  # augmented copies included
     info = {

@@ -9,10 +9,12 @@ No argparse here.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from model.baselines.store import save_baseline
@@ -20,6 +22,7 @@ from model.bundle import BuildStep, LoadedModel
 from model.config import DataConfig
 from model.data.windows import Windows
 from model.diffusion.history import window_features
+from model.diffusion.train import NOISE_STREAM
 from model.fitting import FitConfig, fit_metrics, fit_over_codec
 from model.set_generator import KIND, SetGenerator, SetGeneratorConfig, future_local
 from model.training_loop import Split
@@ -48,8 +51,13 @@ def set_generator_config(cfg: SetGeneratorConfig, dc: DataConfig, chunk_steps: i
                                max_steps=max_steps, horizons=tuple(h for h in cfg.horizons if h <= max_steps))
 
 
-def train_set_generator(job: SetGeneratorJob, source: LoadedModel, train: Windows, val: Windows):
-    """A ``SetGenerator`` fitted on ``train``: its metrics, configs and modules (``model.fitting.Trainer``)."""
+def train_set_generator(job: SetGeneratorJob, source: LoadedModel, train: Windows, val: Windows,
+                        noisy_train: Callable[[np.random.Generator], Windows] | None = None):
+    """A ``SetGenerator`` fitted on ``train``: its metrics, configs and modules (``model.fitting.Trainer``).
+
+    ``noisy_train(rng)``: a draw of ``train`` with noisy histories, a fresh one each epoch; the targets are then
+    the true futures in the frame of the *noisy* history, which is what a served forecast is anchored to.
+    """
     dc, codec = source.data_cfg, source.codec
     cfg = set_generator_config(job.model, dc, codec.cfg.chunk_steps)
 
@@ -60,7 +68,14 @@ def train_set_generator(job: SetGeneratorJob, source: LoadedModel, train: Window
     model = SetGenerator(cfg)
     tr = split(train)
     model.history.normalizer.fit(torch.as_tensor(tr.feats, dtype=torch.float32))
-    metrics = fit_metrics(model, tr, split(val), job.train, dc.min_history, KIND, job.progress)
+    refresh = None
+    if noisy_train is not None:
+        noise_rng = np.random.default_rng([job.train.seed, NOISE_STREAM])  # the loop's own stream stays as it was
+
+        def refresh(epoch: int) -> Split:
+            return split(noisy_train(noise_rng))
+
+    metrics = fit_metrics(model, tr, split(val), job.train, dc.min_history, KIND, job.progress, refresh)
     return metrics, {"set_generator": cfg, "codec": codec.cfg}, {"model": model, "codec": codec}
 
 

@@ -55,8 +55,14 @@ def diffusion_split(w: Windows, dc: DataConfig, max_steps: int) -> Split:
     return Split(window_features(w, dc), torch.as_tensor(disp, dtype=torch.float32), torch.as_tensor(mask))
 
 
-def train_diffusion_bc(job: BaselineJob, source: LoadedModel, train: Windows, val: Windows):
+def _clean_only(noisy_train) -> None:
+    if noisy_train is not None:
+        raise ValueError("history noise trains the set generator only; the baselines train on the histories as given")
+
+
+def train_diffusion_bc(job: BaselineJob, source: LoadedModel, train: Windows, val: Windows, noisy_train=None):
     """A trained ``DiffusionBC``'s metrics, config and module (``model.fitting.Trainer``)."""
+    _clean_only(noisy_train)
     dc, chunk = source.data_cfg, source.codec.cfg.chunk_steps
     cfg = dataclasses.replace(job.diffusion, obs_steps=dc.obs_steps, context_dim=dc.context_dim, chunk_steps=chunk,
                               max_steps=(dc.future_steps // chunk) * chunk)
@@ -68,8 +74,9 @@ def train_diffusion_bc(job: BaselineJob, source: LoadedModel, train: Windows, va
     return metrics, {"diffusion_bc": cfg}, {"model": model}
 
 
-def train_autoregressive(job: BaselineJob, source: LoadedModel, train: Windows, val: Windows):
+def train_autoregressive(job: BaselineJob, source: LoadedModel, train: Windows, val: Windows, noisy_train=None):
     """A ``TokenTransformer`` trained on the codec's closed-loop tokens: metrics, configs, modules."""
+    _clean_only(noisy_train)
     dc, codec = source.data_cfg, source.codec
     cfg = dataclasses.replace(job.autoregressive, obs_steps=dc.obs_steps, context_dim=dc.context_dim,
                               codebook_size=codec.cfg.codebook_size,

@@ -89,7 +89,8 @@ def set_generator_job(args: argparse.Namespace):
         raise ValueError("--set-fde-weight must be >= 0, --set-history-dropout in [0, 1] and --val-stride >= 1")
     train = FitConfig(**_own(args, FIT), seed=args.seed, batch_size=args.batch_size, weight_decay=args.weight_decay,
                       max_batches_per_epoch=args.max_batches, train_context=args.train_context,
-                      augment_copies=args.augment_copies, augment_scale=args.augment_scale, ema_decay=args.ema_decay)
+                      augment_copies=args.augment_copies, augment_scale=args.augment_scale, ema_decay=args.ema_decay,
+                      history_noise_m=args.history_noise_m)
     return SetGeneratorJob(
         out=Path(args.out), codec_from=Path(args.codec_from), data_dir=Path(args.data_dir) if args.data_dir else None,
         scene=args.scene, model=SetGeneratorConfig(**model), train=train, val_stride=args.val_stride,

@@ -16,12 +16,12 @@ from model.cli.build_plan import plan_build, planned_bundle
 from model.cli.main import build_parser
 from model.cli.recipe import load_recipe
 from model.config import to_dict
+from model.fitting import FIT_ADDED_KEYS
 from model.forecaster import DEFAULT_CHECKPOINT
 from model.train import read_train_config
 
 RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "default.toml"
 # FitConfig keys added after the shipped members were trained, and the value that is what their training did.
-FIT_ADDED_KEYS = {"augment_scale": 1.0}
 
 
 def _as_json(value):
