@@ -20,12 +20,17 @@ def rotation(angle: np.ndarray) -> np.ndarray:
 def to_frame(points: np.ndarray, origin: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """World points ``(..., T, 2)`` into the frame (origin ``(..., 2)``, angle ``(...,)``)."""
     rel = points - origin[..., None, :]
-    return np.einsum("...ji,...tj->...ti", rotation(angle), rel)  # R^T applied to each point
+    # R^T applied to each point, written out: the (..., 2, 2) matrices and einsum cost more than the products.
+    c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
+    x, y = rel[..., 0], rel[..., 1]
+    return np.stack([c * x + s * y, -s * x + c * y], -1)
 
 
 def from_frame(points: np.ndarray, origin: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Frame points ``(..., T, 2)`` back into the world; the inverse of ``to_frame``."""
-    return np.einsum("...ij,...tj->...ti", rotation(angle), points) + origin[..., None, :]
+    c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
+    x, y = points[..., 0], points[..., 1]
+    return np.stack([c * x + -s * y, s * x + c * y], -1) + origin[..., None, :]
 
 
 def headings(points: np.ndarray, min_step: float) -> np.ndarray:
