@@ -131,15 +131,15 @@ def encode_search(history: np.ndarray, future: np.ndarray, table: np.ndarray, ge
     # (rows, codebook, c, 2) difference array (several times faster for the many rows of a forecast's draws).
     flat = torch.from_numpy(np.ascontiguousarray(table.reshape(len(table), -1)))
     code_sq = (flat ** 2).sum(1)
+    neg2flat_t = (-2.0 * flat).T  # exact: a power of two scales every product and sum without rounding
     for j in range(future.shape[1] // c):
         target = normalise_chunk(future[item, j * c:(j + 1) * c], origin, heading, scale).reshape(len(item), -1)
-        # In place, in torch: the (rows, codebook) arrays of a forecast's draws are its largest temporaries.
+        # The squared distances before their clamp at 0, in place: (rows, codebook) is the largest temporary of
+        # a forecast's draws, and only each row's few cheapest entries go on to the costs.
         t = torch.from_numpy(target)
-        sq = (t ** 2).sum(1)[:, None] - 2.0 * (t @ flat.T)
-        sq.add_(code_sq[None]).clamp_(min=0.0)
-        err = sq.mul_(torch.from_numpy(scale ** 2)[:, None]).add_(torch.from_numpy(cost)[:, None]).numpy()
-        rows, toks = _best_per_item(err, item, n, beam)
-        item, cost = item[rows], err[rows, toks]
+        sq = (t @ neg2flat_t).add_((t ** 2).sum(1)[:, None]).add_(code_sq[None]).numpy()
+        rows, toks, cost = _best_per_item(sq, cost, scale ** 2, n, beam)
+        item = item[rows]
         seqs = np.concatenate([seqs[rows], toks[:, None]], 1)
         world = place_chunk(table[toks], origin[rows], heading[rows], scale[rows])
         origin, heading, scale = _advance(np.concatenate([origin[rows][:, None], world], 1), heading[rows], geo)
@@ -152,26 +152,31 @@ def encode_search(history: np.ndarray, future: np.ndarray, table: np.ndarray, ge
 SMALL_SEARCH = 32_768  # (rows x codebook) cost entries at most that numpy selects from faster than torch
 
 
-def _best_per_item(err: np.ndarray, item: np.ndarray, n: int, beam: int) -> tuple[np.ndarray, np.ndarray]:
-    """The ``beam`` cheapest (row, token) expansions of each item.
+def _best_per_item(sq: np.ndarray, cost: np.ndarray, scale_sq: np.ndarray, n: int,
+                   beam: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``beam`` cheapest (row, token) expansions of each item, and their costs.
 
-    err: (rows, codebook_size); rows are grouped by item, the same number per item (1 at the start,
-    ``beam`` afterwards), which lets every step work on dense (n, rows_per_item * beam) arrays.
+    sq: (rows, codebook_size) squared distances in chunk units, before the clamp at 0; an expansion costs its
+    row's ``cost`` (rows,) plus ``scale_sq`` (rows,) times its clamped distance, so each row's order is its
+    distances' and only the ``beam`` cheapest of a row are costed. Rows are grouped by item, the same number
+    per item (1 at the start, ``beam`` afterwards), which lets every step work on dense (n, rows_per_item * beam)
+    arrays.
     """
-    rows_per_item = err.shape[0] // n
-    width = min(beam, err.shape[1])
-    if width >= err.shape[1]:
-        top = np.tile(np.arange(err.shape[1]), (err.shape[0], 1))
-    elif err.size > SMALL_SEARCH:  # torch's top-k: a partial selection numpy's argpartition does several times slower
-        top = torch.topk(torch.from_numpy(err), width, dim=1, largest=False, sorted=True).indices.numpy()
+    rows_per_item = sq.shape[0] // n
+    width = min(beam, sq.shape[1])
+    if width >= sq.shape[1]:
+        top = np.tile(np.arange(sq.shape[1]), (sq.shape[0], 1))
+    elif sq.size > SMALL_SEARCH:  # torch's top-k: a partial selection numpy's argpartition does several times slower
+        top = torch.topk(torch.from_numpy(sq), width, dim=1, largest=False, sorted=True).indices.numpy()
     else:  # below it, a torch call costs more than the selection itself
-        top = np.argpartition(err, width - 1, axis=1)[:, :width]
-    cand_cost = np.take_along_axis(err, top, 1).reshape(n, rows_per_item * width)
+        top = np.argpartition(sq, width - 1, axis=1)[:, :width]
+    chosen = np.maximum(np.take_along_axis(sq, top, 1), 0.0) * scale_sq[:, None] + cost[:, None]
+    cand_cost = chosen.reshape(n, rows_per_item * width)
     keep = min(beam, cand_cost.shape[1])
     pick = np.argsort(cand_cost, axis=1, kind="stable")[:, :keep]  # (n, keep), cheapest first
     local_row, local_col = pick // width, pick % width
     rows = (np.arange(n)[:, None] * rows_per_item + local_row).reshape(-1)
-    return rows, top[rows, local_col.reshape(-1)]
+    return rows, top[rows, local_col.reshape(-1)], np.take_along_axis(cand_cost, pick, 1).reshape(-1)
 
 
 def encode_with(history, future, context, token_fn, table, geo: ChunkGeometry, closed_loop: bool) -> np.ndarray:
