@@ -34,9 +34,11 @@ def _aligned_scene(histories: list[np.ndarray], min_step: float) -> tuple[np.nda
     t = max(len(h) for h in histories)
     pos = np.full((len(histories), t, 2), np.nan)
     head = np.zeros((len(histories), t))
-    for i, h in enumerate(histories):
-        pos[i, t - len(h):] = h
-        head[i, t - len(h):] = headings(h, min_step)
+    for idx in indices_by_length(histories):  # histories of one length: their headings in one call
+        n = len(histories[idx[0]])
+        block = np.stack([histories[i] for i in idx])
+        pos[idx, t - n:] = block
+        head[idx, t - n:] = headings(block, min_step)
     return pos, head
 
 
