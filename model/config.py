@@ -144,6 +144,7 @@ class TrainConfig:
     augment_reflect: float = 0.5  # share of those copies that are also mirrored (y -> -y)
     augment_scale: float = 1.0  # those copies' positions (so speeds) scaled log-uniformly in [1/s, s] (1: off)
     history_noise_m: float = 0.0  # std (m) of i.i.d. noise on the observed points the policy sees, fresh each epoch
+    history_noise_per_track: bool = False  # each track's std uniform in [0, history_noise_m] instead
     train_context: str = "recording"  # policy context: "recording" (every track) or "request" (as the service)
     # The policy's epoch kept: lowest "val_loss" or "val_min_ade" (minADE@K of samples on val windows).
     epoch_metric: str = "val_loss"
@@ -174,7 +175,7 @@ EPOCH_METRICS = ("val_loss", "val_min_ade")
 TRAIN_RENAMED_KEYS = {"select_by": "epoch_metric", "select_samples": "epoch_metric_samples",
                       "select_windows": "epoch_metric_windows"}
 # TrainConfig keys added after bundles were written without them, and the value that is what those bundles did.
-TRAIN_ADDED_KEYS: dict[str, Any] = {"augment_scale": 1.0, "history_noise_m": 0.0}
+TRAIN_ADDED_KEYS: dict[str, Any] = {"augment_scale": 1.0, "history_noise_m": 0.0, "history_noise_per_track": False}
 LR_SCHEDULES = ("cosine", "constant")
 
 
@@ -270,9 +271,19 @@ def _choice(name: str, value: Any, choices: tuple[str, ...]) -> str | None:
     return None if value in choices else f"{name} must be one of {list(choices)}, got {value!r}"
 
 
+def noise_law_problem(sigma: Any, per_track: Any) -> str | None:
+    """The problem of a history-noise law (shared by ``TrainConfig`` and ``model.fitting.FitConfig``), or None."""
+    if not isinstance(per_track, bool):
+        return f"history_noise_per_track must be true or false, got {per_track!r}"
+    if per_track and not (_is_number(sigma) and sigma > 0):
+        return f"history_noise_per_track needs history_noise_m > 0 (the largest std), got {sigma!r}"
+    return None
+
+
 def _train_problems(c: TrainConfig):
     """Every field's problem, as one message each."""
-    checks = [_choice("train_context", c.train_context, TRAIN_CONTEXTS),
+    checks = [noise_law_problem(c.history_noise_m, c.history_noise_per_track),
+              _choice("train_context", c.train_context, TRAIN_CONTEXTS),
               _choice("epoch_metric", c.epoch_metric, EPOCH_METRICS),
               _choice("lr_schedule", c.lr_schedule, LR_SCHEDULES)]
     for name, low in (("seed", 0), ("batch_size", 1), ("codec_epochs", 0), ("policy_epochs", 1),

@@ -23,13 +23,13 @@ from torch import nn
 
 from model.bundle import BuildStep, LoadedModel, build_history, load_model
 from model.checkpoint import software_version
-from model.config import DataConfig, InferenceConfig, ReachConfig, TrainConfig, to_dict
+from model.config import DataConfig, InferenceConfig, ReachConfig, TrainConfig, noise_law_problem, to_dict
 from model.data.windows import Windows
 from model.train import TrainJob, job_recordings, job_windows, noisy_history_windows
 from model.training_loop import FitPlan, Split, fit
 
 # FitConfig fields added after checkpoints were written without them, and the value that is what those did.
-FIT_ADDED_KEYS: dict[str, Any] = {"augment_scale": 1.0, "history_noise_m": 0.0}
+FIT_ADDED_KEYS: dict[str, Any] = {"augment_scale": 1.0, "history_noise_m": 0.0, "history_noise_per_track": False}
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,8 @@ class FitConfig:
     # Std (m) of tracker noise added to every training history, drawn afresh each epoch (futures stay clean):
     # the served histories come from real trackers, the training ones from smoothed annotations. 0: off.
     history_noise_m: float = 0.0
+    # Each track's std uniform in [0, history_noise_m] instead: trackers differ, and some histories are clean.
+    history_noise_per_track: bool = False
 
     def __post_init__(self):
         problems = [f"{name} must be an integer >= {low}, got {getattr(self, name)!r}"
@@ -60,6 +62,9 @@ class FitConfig:
         noise = self.history_noise_m
         if not (isinstance(noise, int | float) and math.isfinite(noise) and noise >= 0):
             problems.append(f"history_noise_m must be a finite number >= 0, got {noise!r}")
+        law = noise_law_problem(noise, self.history_noise_per_track)
+        if law:
+            problems.append(law)
         if problems:
             raise ValueError("fit config: " + "; ".join(problems))
 
@@ -68,7 +73,8 @@ class FitConfig:
         return TrainConfig(seed=self.seed, val_stride=val_stride, train_context=self.train_context,
                            augment_copies=self.augment_copies, augment_scale=self.augment_scale,
                            ema_decay=self.ema_decay, weight_decay=self.weight_decay,
-                           history_noise_m=self.history_noise_m)
+                           history_noise_m=self.history_noise_m,
+                           history_noise_per_track=self.history_noise_per_track)
 
     def plan(self) -> FitPlan:
         return FitPlan(self.epochs, self.lr, self.weight_decay, self.batch_size, self.max_batches_per_epoch, self.seed,
@@ -133,7 +139,7 @@ def fit_over_codec(job: CodecBundleJob, kind: str, trainer: Trainer, inference_c
     noisy = None
     if job.train.history_noise_m > 0:
         noisy = noisy_history_windows(recordings[0], train, source.data_cfg, job.train.train_context,
-                                      job.train.history_noise_m)
+                                      job.train.history_noise_m, job.train.history_noise_per_track)
     torch.manual_seed(job.train.seed)  # before the network is built: the seed fixes its initial weights too
     metrics, configs, modules = trainer(job, source, train, val, noisy)
     metrics["train_seconds"] = round(time.time() - t0, 1)

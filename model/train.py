@@ -128,17 +128,19 @@ def policy_windows(recordings: list[Recording], dc: DataConfig, train_context: s
 
 
 def noisy_history_windows(recordings: list[Recording], clean: Windows, dc: DataConfig, train_context: str,
-                          sigma: float) -> Callable[[np.random.Generator], Windows]:
+                          sigma: float, per_track: bool = False) -> Callable[[np.random.Generator], Windows]:
     """A draw of ``clean`` (the ``policy_windows`` of ``recordings``) as a noisy tracker would have seen it.
 
-    Each call adds N(0, sigma^2) (metres) to every point of every track, then rebuilds the windows: the
+    Each call adds N(0, sigma^2) (metres; with ``per_track`` each track's own std, uniform in [0, sigma], so
+    that clean and noisy histories both train and the network reads the noise from the history) to every
+    point of every track, then rebuilds the windows: the
     histories and the history context (from the neighbours' noisy histories too, as the service computes it
     from what a caller sends) are the noisy ones, the futures (and the future context) stay ``clean``'s.
     """
     obs = dc.obs_steps
 
     def draw(rng: np.random.Generator) -> Windows:
-        noisy = policy_windows(jitter_recordings(recordings, sigma, rng), dc, train_context)
+        noisy = policy_windows(jitter_recordings(recordings, sigma, rng, per_track), dc, train_context)
         # windows depend on the tracks' steps only, never on their positions: the same windows in the same order
         if noisy.history.shape != clean.history.shape or not np.array_equal(noisy.future_len, clean.future_len):
             raise RuntimeError("noisy recordings gave other windows than the clean ones")
@@ -182,7 +184,7 @@ def run_training(job: TrainJob) -> Path:
     noisy_train = None
     if job.train.history_noise_m > 0:  # 0: the policy trains exactly as before the option existed
         noisy_train = noisy_history_windows(recordings[0], policy_train, dc, job.train.train_context,
-                                            job.train.history_noise_m)
+                                            job.train.history_noise_m, job.train.history_noise_per_track)
     geo = geometry(dc, cc)
     previous, inference = None, InferenceConfig(**job.inference_changes)
     if job.stage == "policy":

@@ -11,7 +11,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from model.cli.arg_types import non_negative_float, non_negative_int, share
+from model.cli.arg_types import non_negative_float, non_negative_int, parse_bool, share
 from model.cli.help import DefaultsHelpFormatter
 from model.cli.settings import add_inference_args, build_step, inference_changes
 
@@ -84,6 +84,8 @@ def _add_training_options(p: argparse.ArgumentParser, tc) -> None:
     g.add_argument("--history-noise", dest="history_noise_m", type=float, default=tc.history_noise_m,
                    metavar="METRES", help="std of Gaussian noise on every observed history point the policy sees "
                    "(its own and its neighbours', drawn afresh each epoch; the futures stay true; 0: off)")
+    g.add_argument("--history-noise-per-track", type=parse_bool, default=tc.history_noise_per_track, metavar="BOOL",
+                   help="each track's noise std uniform in [0, --history-noise] instead of --history-noise itself")
     g.add_argument("--train-context", choices=TRAIN_CONTEXTS, default=tc.train_context,
                    help="policy context from every track of the recording, or as the service computes it")
     g.add_argument("--epoch-metric", "--select-by", dest="epoch_metric", choices=EPOCH_METRICS,
@@ -100,7 +102,8 @@ def _add_training_options(p: argparse.ArgumentParser, tc) -> None:
                    help="AdamW's decoupled weight decay, codec and policy (a regulariser for folds that over-fit)")
 
 
-TRAINING_OPTION_FIELDS = ("augment_copies", "augment_reflect", "augment_scale", "history_noise_m", "train_context",
+TRAINING_OPTION_FIELDS = ("augment_copies", "augment_reflect", "augment_scale", "history_noise_m",
+                          "history_noise_per_track", "train_context",
                           "epoch_metric", "patience", "ema_decay", "lr_schedule", "lr_warmup_epochs", "weight_decay")
 
 

@@ -33,7 +33,7 @@ OWN = {
 RESIDUALS = ("steps", "meters")  # speed_scaled True / False
 # The options of train it reads besides its own (dests); --out, --data-dir, --scene and --quiet too.
 READS = ("seed", "batch_size", "max_batches", "val_stride", "train_context", "augment_copies", "augment_scale",
-         "ema_decay", "weight_decay", "synthetic_recordings", "threads")
+         "history_noise_m", "history_noise_per_track", "ema_decay", "weight_decay", "synthetic_recordings", "threads")
 
 
 def _defaults() -> dict:
@@ -90,7 +90,8 @@ def set_generator_job(args: argparse.Namespace):
     train = FitConfig(**_own(args, FIT), seed=args.seed, batch_size=args.batch_size, weight_decay=args.weight_decay,
                       max_batches_per_epoch=args.max_batches, train_context=args.train_context,
                       augment_copies=args.augment_copies, augment_scale=args.augment_scale, ema_decay=args.ema_decay,
-                      history_noise_m=args.history_noise_m)
+                      history_noise_m=args.history_noise_m,
+                      history_noise_per_track=args.history_noise_per_track)
     return SetGeneratorJob(
         out=Path(args.out), codec_from=Path(args.codec_from), data_dir=Path(args.data_dir) if args.data_dir else None,
         scene=args.scene, model=SetGeneratorConfig(**model), train=train, val_stride=args.val_stride,

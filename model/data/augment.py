@@ -49,9 +49,12 @@ def augment_recordings(recordings: list[Recording], copies: int, reflect_share: 
     return out
 
 
-def jitter_recordings(recordings: list[Recording], sigma: float, rng: np.random.Generator) -> list[Recording]:
-    """The recordings with i.i.d. N(0, sigma^2) noise (metres) on both coordinates of every point of every track."""
+def jitter_recordings(recordings: list[Recording], sigma: float, rng: np.random.Generator,
+                      per_track: bool = False) -> list[Recording]:
+    """The recordings with i.i.d. N(0, s^2) noise (metres) on both coordinates of every point of every track:
+    s = ``sigma``, or with ``per_track`` each track's own s, uniform in [0, sigma]."""
     def jitter(t: Track) -> Track:
-        return Track(t.ped_id, t.start_step, t.positions + rng.normal(0.0, sigma, t.positions.shape))
+        s = sigma * rng.uniform() if per_track else sigma
+        return Track(t.ped_id, t.start_step, t.positions + rng.normal(0.0, s, t.positions.shape))
 
     return [Recording(rec.name, tuple(jitter(t) for t in rec.tracks), rec.frame_step) for rec in recordings]

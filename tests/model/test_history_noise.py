@@ -103,3 +103,29 @@ def test_history_noise_round_trips_in_the_checkpoint(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     train = from_dict(TrainConfig, manifest["train_config"])
     assert train.history_noise_m == 0.05 and train.train_context == "request"
+
+
+def test_per_track_noise_gives_each_track_its_own_std_up_to_sigma():
+    recs = synthetic_recordings(6, n_recordings=2)
+    jittered = jitter_recordings(recs, SIGMA, np.random.default_rng(4), per_track=True)
+    stds = np.array([(j.positions - t.positions).std() for rec, jit in zip(recs, jittered)
+                     for t, j in zip(rec.tracks, jit.tracks) if len(t.positions) >= 20])
+    assert len(stds) >= 10 and stds.max() < 1.3 * SIGMA
+    assert stds.min() < 0.5 * SIGMA < stds.max()  # some histories nearly clean, some near the largest std
+    assert np.std(stds) > 0.15 * SIGMA  # not one std for every track
+    # The law off draws as before: the same stream as jitter_recordings without the argument
+    same = jitter_recordings(recs, SIGMA, np.random.default_rng(4))
+    again = jitter_recordings(recs, SIGMA, np.random.default_rng(4), per_track=False)
+    assert all(np.array_equal(a.positions, b.positions) for r, s in zip(same, again)
+               for a, b in zip(r.tracks, s.tracks))
+
+
+def test_per_track_noise_needs_a_largest_std_and_round_trips(tmp_path):
+    with pytest.raises(ValueError, match="history_noise_per_track needs history_noise_m > 0"):
+        TrainConfig(history_noise_per_track=True)
+    out = tmp_path / "per_track"
+    assert main(["train", "--out", str(out), "--codec-epochs", "1", "--policy-epochs", "1", "--max-batches", "2",
+                 "--synthetic-recordings", "2", "--train-context", "request", "--history-noise", "0.05",
+                 "--history-noise-per-track", "true", "--quiet", "--threads", "1"]) == 0
+    train = from_dict(TrainConfig, json.loads((out / "manifest.json").read_text())["train_config"])
+    assert train.history_noise_per_track and train.history_noise_m == 0.05

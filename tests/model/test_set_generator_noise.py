@@ -14,9 +14,10 @@ from model.set_generator_train import SetGeneratorJob, run_set_generator_trainin
 TINY = SetGeneratorConfig(d_model=16, hidden=32, draws=4)
 
 
-def _train(codec, out, noise: float):
+def _train(codec, out, noise: float, per_track: bool = False):
     torch.set_num_threads(1)
-    fit = FitConfig(epochs=2, max_batches_per_epoch=3, batch_size=32, history_noise_m=noise, train_context="request")
+    fit = FitConfig(epochs=2, max_batches_per_epoch=3, batch_size=32, history_noise_m=noise, train_context="request",
+                    history_noise_per_track=per_track)
     return run_set_generator_training(SetGeneratorJob(out=out, codec_from=codec, progress=False,
                                                       synthetic_recordings=3, train=fit, model=TINY))
 
@@ -32,6 +33,11 @@ def test_noisy_histories_change_the_training_and_no_noise_changes_nothing(tiny_c
     assert all(torch.equal(a[k], b[k]) for k in a)  # the option off is the training as it was, to the bit
     assert any(not torch.equal(a[k], c[k]) for k in a if k.startswith("model.decoder"))
     assert json.loads((noisy / "manifest.json").read_text())["train_config"]["history_noise_m"] == 0.2
+    # Each track's own std: another training than one std for every track, and recorded
+    per_track = _train(tiny_checkpoint, tmp_path / "per_track", 0.2, per_track=True)
+    d = _weights(per_track)
+    assert any(not torch.equal(c[k], d[k]) for k in c if k.startswith("model.decoder"))
+    assert json.loads((per_track / "manifest.json").read_text())["train_config"]["history_noise_per_track"]
 
 
 def test_the_cli_passes_history_noise_to_the_set_generator(tiny_checkpoint, tmp_path):
@@ -39,9 +45,11 @@ def test_the_cli_passes_history_noise_to_the_set_generator(tiny_checkpoint, tmp_
 
     out = tmp_path / "cli"
     assert main(["train", "--stage", "set-generator", "--codec-from", str(tiny_checkpoint), "--out", str(out),
-                 "--history-noise", "0.05", "--set-epochs", "1", "--max-batches", "2", "--set-d-model", "16",
+                 "--history-noise", "0.05", "--history-noise-per-track", "true",
+                 "--set-epochs", "1", "--max-batches", "2", "--set-d-model", "16",
                  "--set-hidden", "32", "--quiet", "--threads", "1"]) == 0
-    assert json.loads((out / "manifest.json").read_text())["train_config"]["history_noise_m"] == 0.05
+    train_config = json.loads((out / "manifest.json").read_text())["train_config"]
+    assert train_config["history_noise_m"] == 0.05 and train_config["history_noise_per_track"]
 
 
 def test_a_negative_noise_and_noise_for_a_baseline_are_refused(tiny_checkpoint, tmp_path):
