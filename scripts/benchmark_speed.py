@@ -6,9 +6,11 @@ turns with it at least twice, the peer's own timing of the same scene sizes (Tra
 process by its ``peer.py time``). The result is the ratio, measured in one run: an absolute time holds only on
 the machine and at the hour it was taken. ``--baseline-src DIR`` also times another source tree of this
 project (for example a worktree of the previous commit), in its own process, in the same alternation.
+``--http`` also times the same requests over HTTP: ``reachcast serve`` on 127.0.0.1 with its default settings,
+one client (``httpx``, keep-alive) sending ``POST /v1/forecast``, in the same alternation.
 
     python scripts/benchmark_speed.py --peer ../shared/peers/trajectronpp [--agents 1 8 64] [--rounds 10]
-        [--threads 2] [--checkpoint DIR] [--baseline-src DIR] [--out-dir scripts/results/speed]
+        [--threads 2] [--checkpoint DIR] [--baseline-src DIR] [--http] [--out-dir scripts/results/speed]
 
 It refuses to run when the 1-minute load average is above 1.5 (the machine is not idle; ``--force`` runs and
 records it). Writes speed.json and speed.md: the ratios, the machine, its load, the fp32 matmul peak measured
@@ -79,6 +81,43 @@ def time_ours(checkpoint: str | None, agents: list[int], rounds: int) -> dict[st
             fc.forecast([req])
             ts.append((time.perf_counter() - t0) * 1000)
         out[f"{kind}/{n}"] = float(np.median(ts))
+    return out
+
+
+def _body(kind: str, agents: int, seed: int) -> dict:
+    """The JSON of ``_request``'s request for ``POST /v1/forecast`` (the service's default guidance unless the
+    kind sets one)."""
+    body = {"agents": [{"id": str(i), "history": h.tolist()} for i, h in enumerate(walkers(agents))],
+            "num_samples": SAMPLES, "num_tokens": TOKENS, "seed": seed, **KINDS[kind]}
+    return body
+
+
+def time_http(checkpoint: str | None, agents: list[int], rounds: int, threads: int) -> dict[str, float]:
+    """p50 milliseconds of each workload over HTTP: one client, ``POST /v1/forecast``, keep-alive, against
+    ``reachcast serve`` (default settings, ``threads`` torch threads) started for this and stopped after."""
+    import httpx
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from model.forecaster import DEFAULT_CHECKPOINT
+    from tests.serve_process import ServeProcess
+
+    env = {"OMP_NUM_THREADS": str(threads)}
+    with tempfile.TemporaryDirectory() as tmp, ServeProcess(checkpoint or DEFAULT_CHECKPOINT, Path(tmp), env=env,
+                                                              log_level="warning") as server:
+        server.wait_ready()
+        out = {}
+        with httpx.Client(base_url=server.url, timeout=60.0) as client:
+            for kind, n in workloads(agents):
+                for seed in range(2):  # warm-up
+                    client.post("/v1/forecast", json=_body(kind, n, seed)).raise_for_status()
+                ts = []
+                for seed in range(rounds if n <= 8 else max(2, rounds // 3)):
+                    body = _body(kind, n, 100 + seed)
+                    t0 = time.perf_counter()
+                    client.post("/v1/forecast", json=body).raise_for_status()
+                    ts.append((time.perf_counter() - t0) * 1000)
+                out[f"{kind}/{n}"] = float(np.median(ts))
+        server.terminate()
     return out
 
 
@@ -172,13 +211,18 @@ def render(res: dict) -> str:
              "p50 ms per call, the median over the alternating repetitions; ratio = peer ms / ours ms "
              "(above 1: ours is faster). Achieved: GFLOP per call / p50, as a share of the fp32 peak.", "",
              "| request | agents x 20 | Trajectron++ ms | ours ms | ours / peer speed | achieved |"
+             + (" over HTTP ms | HTTP / peer speed |" if res.get("http_ms") else "")
              + (" before (baseline tree) ms | before / now |" if res.get("baseline_ms") else ""),
-             "|---|---|---|---|---|---|" + ("---|---|" if res.get("baseline_ms") else "")]
+             "|---|---|---|---|---|---|" + ("---|---|" if res.get("http_ms") else "")
+             + ("---|---|" if res.get("baseline_ms") else "")]
     for key, ms in res["ours_ms"].items():
         kind, n = key.split("/")
         p = peer.get(n)
         share = res["gflop"][key] / (ms / 1000) / res["peak_gflops"]
         row = f"| {kind} | {n} | {p:.1f} | {ms:.1f} | {p / ms:.2f}x | {share:.1%} |"
+        if res.get("http_ms"):
+            h = res["http_ms"][key]
+            row += f" {h:.1f} | {p / h:.2f}x |"
         if res.get("baseline_ms"):
             b = res["baseline_ms"][key]
             row += f" {b:.1f} | {b / ms:.2f}x |"
@@ -186,9 +230,14 @@ def render(res: dict) -> str:
     draw8, default8 = res["ours_ms"].get("draw200/8"), res["ours_ms"].get("default/8")
     if draw8 and default8:
         lines += ["", f"`draw` 200 at 8 agents takes {draw8 / default8:.2f}x the default request at 8 agents."]
-    lines += ["", "Each repetition (peer first, then ours):", ""]
+    if res.get("http_ms"):
+        added = res["http_ms"]["default/1"] - res["ours_ms"]["default/1"]
+        lines += ["", f"HTTP adds {added:.1f} ms to the 1-agent default request (over HTTP minus in-process)."]
+    lines += ["", "Each repetition (peer first, then ours" + (", then ours over HTTP" if res.get("http_ms") else "")
+              + "):", ""]
     for i, rep in enumerate(res["repetitions"]):
-        lines.append(f"- {i + 1}: peer {rep['peer']}; ours {rep['ours']}")
+        lines.append(f"- {i + 1}: peer {rep['peer']}; ours {rep['ours']}"
+                     + (f"; over HTTP {rep['http']}" if "http" in rep else ""))
     lines += ["", "## Top ops", "", "```", res["profile"], "```", ""]
     return "\n".join(lines)
 
@@ -202,6 +251,7 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=10, help="timed calls per workload (a third above 8 agents)")
     p.add_argument("--repetitions", type=int, default=2, help="turns of peer and ours (at least 2)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--http", action="store_true", help="also time the requests over HTTP (reachcast serve)")
     p.add_argument("--force", action="store_true", help="run even when the machine is not idle (recorded)")
     p.add_argument("--out-dir", type=Path, default=Path(__file__).resolve().parent / "results" / "speed")
     p.add_argument("--ours-only", metavar="JSON", help=argparse.SUPPRESS)  # the child process of --baseline-src
@@ -221,6 +271,8 @@ def main() -> None:
     for _ in range(max(2, args.repetitions)):
         rep = {"peer": time_peer(args.peer, args.agents, args.threads),
                "ours": time_in_process(here, args.checkpoint, args.agents, args.rounds, args.threads)}
+        if args.http:
+            rep["http"] = time_http(args.checkpoint, args.agents, args.rounds, args.threads)
         if args.baseline_src:
             rep["baseline"] = time_in_process(args.baseline_src, args.checkpoint, args.agents, args.rounds,
                                               args.threads)
@@ -234,6 +286,7 @@ def main() -> None:
                             text=True).stdout.strip()
     res = {"peer_ms": median("peer"), "ours_ms": median("ours"), "repetitions": reps,
            "baseline_ms": median("baseline") if args.baseline_src else None,
+           "http_ms": median("http") if args.http else None,
            "peak_gflops": fp32_peak_gflops(), "gflop": gflop_per_call(args.checkpoint, args.agents),
            "profile": top_ops(args.checkpoint, max(args.agents)),
            "meta": {"command": "python scripts/benchmark_speed.py " + " ".join(sys.argv[1:]), "machine": machine(),
