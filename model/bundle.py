@@ -31,6 +31,7 @@ from model.codec.haq import HAQCodec
 from model.config import (
     DATA_ADDED_KEYS,
     INFERENCE_ADDED_KEYS,
+    INFERENCE_RENAMED_KEYS,
     CodecConfig,
     DataConfig,
     InferenceConfig,
@@ -132,6 +133,8 @@ def config_of(manifest: dict[str, Any], key: str, cls, path: str | Path):
              SetGeneratorConfig: SET_GENERATOR_ADDED_KEYS}.get(cls)
     try:
         data = manifest["configs"][key]
+        if cls is InferenceConfig and isinstance(data, dict):
+            data = {INFERENCE_RENAMED_KEYS.get(k, k): v for k, v in data.items()}
         if added and isinstance(data, dict):
             data = {**added, **data}
         return from_dict(cls, data)
@@ -141,8 +144,8 @@ def config_of(manifest: dict[str, Any], key: str, cls, path: str | Path):
 
 def check_generator(inference: InferenceConfig, configs: dict[str, Any], path: str | Path) -> None:
     """CheckpointError when the inference config names the set generator and the bundle has none."""
-    if inference.generator == "set" and "set_generator" not in configs:
-        raise CheckpointError(f"checkpoint {path}: inference generator 'set' needs a set generator in the bundle "
+    if inference.default_engine == "set" and "set_generator" not in configs:
+        raise CheckpointError(f"checkpoint {path}: inference default_engine 'set' needs a set generator in the bundle "
                               f"(reachcast attach-set-generator); this one has none")
 
 
@@ -264,7 +267,7 @@ def attach_set_generator(path: str | Path, members: list[SetGenerator], codec_st
     ``codec_states`` (one per member) are the codecs they were trained over: each must be this bundle's, tensor
     for tensor, since the draws are served as this codec's tokens. ``metrics`` (one per member) go into
     ``metrics.set_generator`` (the first's, with all of them under ``members`` when there are several);
-    ``changes`` updates the inference config at the same time (for example ``generator="set"``).
+    ``changes`` updates the inference config at the same time (for example ``default_engine="set"``).
     """
     if not members or len(metrics) != len(members) or len(codec_states) != len(members):
         raise ValueError("attach at least one set generator, with one codec state and one metrics record each")

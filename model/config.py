@@ -190,11 +190,14 @@ FINAL_TOKENS = ("threshold", "sample")
 # Inference keys added to format 2 after bundles were written with it, and the value that is what those
 # bundles did (frozen here, not today's default): a manifest without such a key reads as that value.
 INFERENCE_ADDED_KEYS: dict[str, Any] = {"final_tokens": "threshold", "noise_scale": 1.0, "compile_guidance": False,
-                                        "generator": "policy", "set_beam": 4, "set_noise_scale": 1.0,
+                                        "default_engine": "policy", "set_beam": 4, "set_noise_scale": 1.0,
                                         "set_mirror": False}
-# What draws a forecast's samples: the token diffusion policy (the paper; guided by the reachable sets), or the
-# bundle's best-of-K set generator (model.set_generator; one network pass per draw, no guidance).
-GENERATORS = ("policy", "set")
+# Inference keys renamed after bundles were written with the old names: a manifest's old key reads as the new one.
+INFERENCE_RENAMED_KEYS = {"generator": "default_engine"}
+# The engines of a bundle of ours that can be its default (what draws a request that names no engine): the token
+# diffusion policy (the paper; guided by the reachable sets), or the best-of-K set generator (model.set_generator;
+# one network pass per draw, no guidance).
+DEFAULT_ENGINES = ("policy", "set")
 # How representatives are chosen when a request draws more than it returns (model.representatives); "none",
 # the value of bundles written before there was a choice, means the first method, k-medoids.
 SELECTIONS = ("none", *REPRESENTATIVE_METHODS)
@@ -233,10 +236,10 @@ class InferenceConfig:
     # Std of the start noise A_K (1: the model's prior N(0, I)): a sampler temperature. Choose it on a val
     # split, never on a test scene.
     noise_scale: float = 1.0
-    # What draws the samples (GENERATORS): "set" needs a bundle with a set generator (reachcast
-    # attach-set-generator), which then draws every unguided request's samples; it cannot guide, so a request
-    # with guidance_scale > 0 still gets the guided policy (at noise_scale).
-    generator: str = "policy"
+    # The engine of a request that names none (DEFAULT_ENGINES): "set" needs a bundle with a set generator
+    # (reachcast attach-set-generator), which then draws every unguided request's samples; it cannot guide, so a
+    # request with guidance_scale > 0 and no engine still gets the guided policy (at noise_scale).
+    default_engine: str = "policy"
     # Beam of the closed-loop search that turns the set generator's draws into tokens (encode_beam is
     # /v1/encode's): a narrow beam suffices, since a draw is already a plausible future and the search only
     # has to find its nearest tokens, and every draw pays for the beam.
@@ -313,10 +316,11 @@ def _inference_problems(c: InferenceConfig):
         _choice("soft_decode", c.soft_decode, SOFT_DECODES),
         _choice("context_source", c.context_source, CONTEXT_SOURCES),
         _choice("precision", c.precision, PRECISIONS), _choice("selection", c.selection, SELECTIONS),
-        _choice("final_tokens", c.final_tokens, FINAL_TOKENS), _choice("generator", c.generator, GENERATORS),
+        _choice("final_tokens", c.final_tokens, FINAL_TOKENS),
+        _choice("default_engine", c.default_engine, DEFAULT_ENGINES),
     ]
-    if c.generator == "set" and c.default_guidance_scale != 0:
-        checks.append(f"default_guidance_scale must be 0 with generator 'set' (the set generator draws only "
+    if c.default_engine == "set" and c.default_guidance_scale != 0:
+        checks.append(f"default_guidance_scale must be 0 with default_engine 'set' (the set generator draws only "
                       f"unguided requests), got {c.default_guidance_scale!r}")
     if not _is_int(c.steps) or c.steps < 0:
         checks.append(f"steps must be an integer >= 0, got {c.steps!r}")

@@ -62,10 +62,6 @@ class ModelInfo:
         'or "fp32" where the CPU has no bf16 matrix kernels'))
     metrics: Mapping[str, Any] = field(metadata=doc(
         "evaluation results recorded in the checkpoint at training time"))
-    generator: str = field(metadata=doc(
-        '"policy": the diffusion policy draws every sample; "set": the best-of-K set generator draws the samples '
-        "of requests with guidance_scale 0 and the guided policy those with guidance_scale > 0; a baseline's: its "
-        "kind"))
     engines: tuple[str, ...] = field(metadata=doc(
         'what can draw the samples: "policy" (the token diffusion policy, guided when guidance_scale > 0), "set" '
         "(the best-of-K set generator) where the bundle has one, or a baseline's kind"))
@@ -117,10 +113,10 @@ def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: In
     ``checkpoint_sha256`` is the bundle's identity hash; without reachable sets the default guidance scale is 0.
     ``precision``: what the network runs at here (the baselines' networks run in fp32). ``engines``: what can
     draw (default: the kind alone); ``guidable_engines`` those of them that guide, kept only with reachable sets.
-    The default engine is the inference config's ``generator`` where the model has it, else the first engine.
+    The default engine is the inference config's ``default_engine`` where the model has it, else the first engine.
     """
     engines = engines or (kind,)
-    default_engine = inference.generator if inference.generator in engines else engines[0]
+    default_engine = inference.default_engine if inference.default_engine in engines else engines[0]
     # A default request is guided only where its engine can be, and only with reachable sets.
     guided_default = reach is not None and default_engine in guidable_engines
     return ModelInfo(
@@ -132,5 +128,5 @@ def bundle_info(manifest: Mapping[str, Any], data_cfg: DataConfig, inference: In
         default_guidance_scale=inference.default_guidance_scale if guided_default else 0.0,
         reachable_sets=reachable_sets(reach), selection=method_named(inference.selection),
         default_draw=inference.default_draw, precision=precision, metrics=dict(manifest.get("metrics", {})),
-        generator=inference.generator if kind == "reachcast" else kind, engines=tuple(engines),
+        engines=tuple(engines),
         default_engine=default_engine, guidable_engines=tuple(guidable_engines) if reach is not None else ())

@@ -198,7 +198,7 @@ class Limits(_message.Message):
     def __init__(self, max_agents: _Optional[int] = ..., max_samples: _Optional[int] = ..., max_body_bytes: _Optional[int] = ..., max_encode_tokens: _Optional[int] = ..., max_streams: _Optional[int] = ..., max_draw: _Optional[int] = ...) -> None: ...
 
 class ModelInfoResponse(_message.Message):
-    __slots__ = ("name", "version", "checkpoint_sha256", "dt", "obs_steps", "min_history", "chunk_steps", "max_tokens", "default_tokens", "codebook_size", "context_dim", "context_source", "denoiser", "diffusion_steps", "default_guidance_scale", "reachable_sets", "limits", "metrics", "selection", "default_draw", "kind", "precision", "generator", "engines", "default_engine", "guidable_engines")
+    __slots__ = ("name", "version", "checkpoint_sha256", "dt", "obs_steps", "min_history", "chunk_steps", "max_tokens", "default_tokens", "codebook_size", "context_dim", "context_source", "denoiser", "diffusion_steps", "default_guidance_scale", "reachable_sets", "limits", "metrics", "selection", "default_draw", "kind", "precision", "engines", "default_engine", "guidable_engines")
     NAME_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     CHECKPOINT_SHA256_FIELD_NUMBER: _ClassVar[int]
@@ -221,7 +221,6 @@ class ModelInfoResponse(_message.Message):
     DEFAULT_DRAW_FIELD_NUMBER: _ClassVar[int]
     KIND_FIELD_NUMBER: _ClassVar[int]
     PRECISION_FIELD_NUMBER: _ClassVar[int]
-    GENERATOR_FIELD_NUMBER: _ClassVar[int]
     ENGINES_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_ENGINE_FIELD_NUMBER: _ClassVar[int]
     GUIDABLE_ENGINES_FIELD_NUMBER: _ClassVar[int]
@@ -247,11 +246,10 @@ class ModelInfoResponse(_message.Message):
     default_draw: int
     kind: str
     precision: str
-    generator: str
     engines: _containers.RepeatedScalarFieldContainer[str]
     default_engine: str
     guidable_engines: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., dt: _Optional[float] = ..., obs_steps: _Optional[int] = ..., min_history: _Optional[int] = ..., chunk_steps: _Optional[int] = ..., max_tokens: _Optional[int] = ..., default_tokens: _Optional[int] = ..., codebook_size: _Optional[int] = ..., context_dim: _Optional[int] = ..., context_source: _Optional[str] = ..., denoiser: _Optional[str] = ..., diffusion_steps: _Optional[int] = ..., default_guidance_scale: _Optional[float] = ..., reachable_sets: _Optional[_Iterable[_Union[ReachableSet, _Mapping]]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., metrics: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., selection: _Optional[str] = ..., default_draw: _Optional[int] = ..., kind: _Optional[str] = ..., precision: _Optional[str] = ..., generator: _Optional[str] = ..., engines: _Optional[_Iterable[str]] = ..., default_engine: _Optional[str] = ..., guidable_engines: _Optional[_Iterable[str]] = ...) -> None: ...
+    def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., checkpoint_sha256: _Optional[str] = ..., dt: _Optional[float] = ..., obs_steps: _Optional[int] = ..., min_history: _Optional[int] = ..., chunk_steps: _Optional[int] = ..., max_tokens: _Optional[int] = ..., default_tokens: _Optional[int] = ..., codebook_size: _Optional[int] = ..., context_dim: _Optional[int] = ..., context_source: _Optional[str] = ..., denoiser: _Optional[str] = ..., diffusion_steps: _Optional[int] = ..., default_guidance_scale: _Optional[float] = ..., reachable_sets: _Optional[_Iterable[_Union[ReachableSet, _Mapping]]] = ..., limits: _Optional[_Union[Limits, _Mapping]] = ..., metrics: _Optional[_Union[_struct_pb2.Struct, _Mapping]] = ..., selection: _Optional[str] = ..., default_draw: _Optional[int] = ..., kind: _Optional[str] = ..., precision: _Optional[str] = ..., engines: _Optional[_Iterable[str]] = ..., default_engine: _Optional[str] = ..., guidable_engines: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class StreamMessage(_message.Message):
     __slots__ = ("json",)

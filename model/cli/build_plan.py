@@ -126,8 +126,9 @@ def planned_bundle(stages: list[Stage], parser: argparse.ArgumentParser) -> Plan
         for args in by_kind.get(kind, []):
             inference = dataclasses.replace(inference, **inference_changes(args))
     check_inference(inference, pc, "the recipe's bundle")
-    if inference.generator == "set" and not members:
-        raise RecipeError("the recipe's [inference] generator 'set' needs a set generator: a [set-generator] table")
+    if inference.default_engine == "set" and not members:
+        raise RecipeError("the recipe's [inference] default-engine 'set' needs a set generator: a [set-generator] "
+                          "table")
     configs["inference"] = inference
     provenance = {"source": "eth_ucy", "scene": job.scene} if job.data_dir is not None else {"source": "synthetic"}
     return PlannedBundle(bundle_name(provenance), configs, job.train, tuple(m.train for m in members))

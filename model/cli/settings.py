@@ -17,8 +17,8 @@ from model.bundle import BuildStep, command_step
 from model.cli.arg_types import parse_bool
 from model.config import (
     CONTEXT_SOURCES,
+    DEFAULT_ENGINES,
     FINAL_TOKENS,
-    GENERATORS,
     GUIDE_POINTS,
     PRECISIONS,
     SAMPLERS,
@@ -29,7 +29,9 @@ from model.config import (
 
 CHOICES = {"sampler": SAMPLERS, "guide_point": GUIDE_POINTS, "soft_decode": SOFT_DECODES,
            "context_source": CONTEXT_SOURCES, "precision": PRECISIONS, "selection": SELECTIONS,
-           "final_tokens": FINAL_TOKENS, "generator": GENERATORS}
+           "final_tokens": FINAL_TOKENS, "default_engine": DEFAULT_ENGINES}
+# Older names of inference flags, still accepted (the manifest's old keys read as the new ones too).
+FLAG_ALIASES = {"default_engine": ("--generator",)}
 HELP = {
     "sampler": "ddpm: ancestral over all K steps (the paper); ddim: deterministic, --steps of them",
     "steps": "DDIM steps (1 .. K); 0 means DDPM. Given alone, it also picks the sampler",
@@ -53,8 +55,8 @@ HELP = {
     "set_mirror": "draw half the set generator's samples (each with probability 1/2) in the mirrored world, "
                   "mirrored back: a mirror-symmetric generator",
     "set_beam": "beam of the search that turns the set generator's draws into tokens",
-    "generator": "what draws the samples: the diffusion policy, or the bundle's best-of-K set generator "
-                 "(set: also --default-guidance-scale 0 unless given)",
+    "default_engine": "the engine of a request that names none: the diffusion policy, or the bundle's best-of-K "
+                      "set generator (set: also --default-guidance-scale 0 unless given; --generator: its old name)",
 }
 
 
@@ -66,7 +68,8 @@ def add_inference_args(p: argparse.ArgumentParser) -> None:
     for f in dataclasses.fields(InferenceConfig):
         kind = hints[f.name]
         parse = parse_bool if kind is bool else kind
-        group.add_argument("--" + f.name.replace("_", "-"), dest=f"inference_{f.name}", type=parse,
+        group.add_argument("--" + f.name.replace("_", "-"), *FLAG_ALIASES.get(f.name, ()), dest=f"inference_{f.name}",
+                           type=parse,
                            default=argparse.SUPPRESS, choices=CHOICES.get(f.name),
                            metavar=None if f.name in CHOICES else kind.__name__.upper(),
                            help=f"{HELP.get(f.name, 'inference setting')} (new bundle: {f.default})")
@@ -80,7 +83,7 @@ def inference_changes(args: argparse.Namespace) -> dict[str, Any]:
         changes["sampler"] = "ddim" if changes["steps"] else "ddpm"
     if changes.get("sampler") == "ddpm" and "steps" not in changes:
         changes["steps"] = 0
-    if changes.get("generator") == "set" and "default_guidance_scale" not in changes:
+    if changes.get("default_engine") == "set" and "default_guidance_scale" not in changes:
         changes["default_guidance_scale"] = 0.0  # the set generator cannot guide: its default is off
     return changes
 

@@ -52,7 +52,7 @@ threads = 1
 
 [inference]
 steps = 2
-generator = "set"
+default-engine = "set"
 set-mirror = true
 encode-beam = 2
 """
@@ -152,8 +152,9 @@ def test_a_rerun_skips_every_stage_and_a_changed_table_reruns_what_reads_it(buil
     (TRAIN + REST.replace("seeds = [0, 1]", "seeds = [1, 1]"), r"\[set-generator\] seeds = \[1, 1\]: the members"),
     (TRAIN + REST.replace("set-epochs = 1", "codec-epochs = 1"), r"\[set-generator\] codec-epochs: not read by"),
     (TRAIN + REST.replace("set-draws = 4", "set-draws = 0"), r"draws must be >= 1"),
-    (TRAIN + REST.replace("generator = \"set\"", "generator = \"gan\""), r"\[inference\] generator = 'gan': must be"),
-    (TRAIN + "[inference]\ngenerator = 'set'\n", r"generator 'set' needs a set generator"),
+    (TRAIN + REST.replace("default-engine = \"set\"", "default-engine = \"gan\""),
+     r"\[inference\] default-engine = 'gan': must be"),
+    (TRAIN + "[inference]\ndefault-engine = 'set'\n", r"default-engine 'set' needs a set generator"),
     (TRAIN + "[inference]\nsteps = 40\n", r"steps must be in \[1, 10\]"),
     ("scene = 3\n" + TRAIN, r"scene = 3: expected a string"),
     ("[trian]\n", r"unknown key 'trian' \(did you mean train\?\)"),

@@ -54,7 +54,7 @@ def attached(tiny_reach_checkpoint, set_checkpoint, tmp_path_factory) -> Path:
     """The tiny bundle with that set generator attached and serving (``--generator set``)."""
     out = tmp_path_factory.mktemp("setgen") / "bundle"
     assert main(["attach-set-generator", "--checkpoint", str(tiny_reach_checkpoint), "--from",
-                 str(set_checkpoint), "--out", str(out), "--generator", "set"]) == 0
+                 str(set_checkpoint), "--out", str(out), "--default-engine", "set"]) == 0
     return out
 
 
@@ -119,7 +119,7 @@ def test_the_config_refuses_horizons_beyond_its_steps():
 
 def test_trained_draws_cover_held_out_futures_better_than_constant_velocity(set_checkpoint):
     fc = load_forecaster(set_checkpoint)
-    assert fc.info.kind == fc.info.generator == "set-generator" and fc.info.engines == ("set-generator",)
+    assert fc.info.kind == fc.info.default_engine == "set-generator" and fc.info.engines == ("set-generator",)
     w = make_windows(synthetic_recordings(555, n_recordings=2), DataConfig(future_steps=12, min_future_steps=12))
     w = w.select(np.arange(0, len(w), 6))
     out = fc.forecast([SceneRequest(list(w.history), 10, 3, 0.0, 1, contexts=list(w.context[:, :8]))])[0]
@@ -252,7 +252,7 @@ def test_an_ensemble_draws_each_future_from_one_of_its_members(tiny_reach_checkp
                           ("ab", [set_checkpoint, second_set_checkpoint])):
         bundles[name] = tmp_path / name
         assert main(["attach-set-generator", "--checkpoint", str(tiny_reach_checkpoint), "--out", str(bundles[name]),
-                     "--from", *map(str, sources), "--generator", "set"]) == 0
+                     "--from", *map(str, sources), "--default-engine", "set"]) == 0
     m = read_manifest(bundles["ab"])
     assert m["configs"]["set_generator_members"] == 2 and "set_generator_members" not in read_manifest(bundles["a"])[
         "configs"]
@@ -293,7 +293,8 @@ def test_a_guided_request_gets_the_guided_policy(forecaster, attached, tiny_reac
     # The set generator cannot guide: it draws the unguided requests (the default, scale 0), and a request that
     # asks for guidance is answered by the bundle's guided policy, as the bundle without the generator answers.
     assert forecaster.info.default_guidance_scale == 0.0 and forecaster.info.kind == "reachcast"
-    assert forecaster.info.generator == "set" and Forecaster.load(tiny_reach_checkpoint).info.generator == "policy"
+    assert forecaster.info.default_engine == "set"
+    assert Forecaster.load(tiny_reach_checkpoint).info.default_engine == "policy"
     guided = SceneRequest(_histories(3, 6), 5, 3, 1.0, 8)
     unguided = SceneRequest(_histories(2, 7), 4, 3, 0.0, 9)
     policy = Forecaster.load(tiny_reach_checkpoint)
@@ -302,27 +303,40 @@ def test_a_guided_request_gets_the_guided_policy(forecaster, attached, tiny_reac
     np.testing.assert_array_equal(both[0].tokens, forecaster.forecast([unguided])[0].tokens)
     assert not np.array_equal(both[0].tokens, policy.forecast([unguided])[0].tokens)  # the generator's draws
     assert main(["set-inference", "--checkpoint", str(attached), "--default-guidance-scale", "1"]) == 2
-    assert "default_guidance_scale must be 0 with generator 'set'" in capsys.readouterr().err
+    assert "default_guidance_scale must be 0 with default_engine 'set'" in capsys.readouterr().err
 
 
 def test_switching_back_to_the_policy_serves_the_policy(attached, tiny_reach_checkpoint, tmp_path):
     back = tmp_path / "back"
-    assert main(["set-inference", "--checkpoint", str(attached), "--out", str(back), "--generator", "policy",
+    assert main(["set-inference", "--checkpoint", str(attached), "--out", str(back), "--default-engine", "policy",
                  "--default-guidance-scale", "1"]) == 0
     req = SceneRequest(_histories(3, 4), 5, 3, 1.0, 8)
     np.testing.assert_array_equal(Forecaster.load(back).forecast([req])[0].tokens,
                                   Forecaster.load(tiny_reach_checkpoint).forecast([req])[0].tokens)
 
 
-def test_generator_set_needs_a_set_generator(tiny_reach_checkpoint, tmp_path, capsys):
+def test_default_engine_set_needs_a_set_generator(tiny_reach_checkpoint, tmp_path, capsys):
     assert main(["set-inference", "--checkpoint", str(tiny_reach_checkpoint), "--out", str(tmp_path / "x"),
-                 "--generator", "set"]) == 2
+                 "--default-engine", "set"]) == 2
     assert "attach-set-generator" in capsys.readouterr().err and not (tmp_path / "x").exists()
     m = read_manifest(tiny_reach_checkpoint)
-    inference = dict(m["configs"]["inference"], generator="set", default_guidance_scale=0.0)
+    inference = dict(m["configs"]["inference"], default_engine="set", default_guidance_scale=0.0)
     rewrite_bundle(tiny_reach_checkpoint, dict(m, configs=dict(m["configs"], inference=inference)), tmp_path / "odd")
     with pytest.raises(CheckpointError, match="needs a set generator"):
         Forecaster.load(tmp_path / "odd")
+
+
+def test_a_manifest_and_a_command_line_with_the_old_name_generator_still_work(attached, tmp_path):
+    """Bundles written before default_engine had its name store it as "generator"; --generator is its old flag."""
+    m = read_manifest(attached)
+    inference = {("generator" if k == "default_engine" else k): v for k, v in m["configs"]["inference"].items()}
+    assert inference["generator"] == "set" and "default_engine" not in inference
+    rewrite_bundle(attached, dict(m, configs=dict(m["configs"], inference=inference)), tmp_path / "old")
+    assert Forecaster.load(tmp_path / "old").info.default_engine == "set"
+    assert main(["set-inference", "--checkpoint", str(tmp_path / "old"), "--out", str(tmp_path / "back"),
+                 "--generator", "policy", "--default-guidance-scale", "1"]) == 0
+    written = read_manifest(tmp_path / "back")["configs"]["inference"]
+    assert written["default_engine"] == "policy" and "generator" not in written
 
 
 def test_attaching_refuses_a_generator_of_another_codec(set_checkpoint, tmp_path, capsys):
@@ -336,7 +350,7 @@ def test_attaching_refuses_a_generator_of_another_codec(set_checkpoint, tmp_path
 
 def test_the_attached_bundle_records_the_generator_and_its_training(attached, set_checkpoint):
     m = json.loads((attached / "manifest.json").read_text())
-    assert "set_generator.safetensors" in m["files"] and m["configs"]["inference"]["generator"] == "set"
+    assert "set_generator.safetensors" in m["files"] and m["configs"]["inference"]["default_engine"] == "set"
     assert m["configs"]["set_generator"]["draws"] == 8
     trained = m["metrics"]["set_generator"]
     assert trained["trained_from"]["checkpoint_sha256"] == read_manifest(set_checkpoint)["bundle_sha256"]
@@ -396,7 +410,7 @@ def test_the_service_serves_an_attached_set_generator(attached):
     history = [[0.4 * i, 0.1 * i] for i in range(8)]
     with LiveServer(Settings(checkpoint=str(attached))) as live:
         info = httpx.get(live.url + "/v1/model", timeout=30).json()
-        assert info["generator"] == "set" and info["default_guidance_scale"] == 0.0
+        assert info["default_engine"] == "set" and info["default_guidance_scale"] == 0.0
         assert info["checkpoint_sha256"] == read_manifest(attached)["bundle_sha256"]
         body = {"agents": [{"id": "a", "history": history}], "num_samples": 3, "seed": 4, "num_tokens": 2}
         r = httpx.post(live.url + "/v1/forecast", json=body, timeout=60)

@@ -12,7 +12,7 @@ def test_shipped_checkpoint_loads_and_forecasts():
     info = fc.info
     assert info.codebook_size == 256 and info.diffusion_steps == 10 and info.chunk_steps == 4
     # The set generator draws the default (unguided) requests; a guided request gets the guided policy.
-    assert len(info.reachable_sets) >= 1 and info.generator == "set" and info.default_guidance_scale == 0
+    assert len(info.reachable_sets) >= 1 and info.default_engine == "set" and info.default_guidance_scale == 0
     hist = [np.array([[0.0, 0.0], [0.4, 0.05], [0.8, 0.1], [1.2, 0.1], [1.6, 0.15], [2.0, 0.2]])]
     for scale in (info.default_guidance_scale, 1.0):
         out = fc.forecast([SceneRequest(hist, 20, 3, scale, 0)])[0]
