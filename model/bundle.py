@@ -39,6 +39,7 @@ from model.config import (
     ReachConfig,
     from_dict,
     to_dict,
+    with_old_keys,
 )
 from model.diffusion.policy import ActionPolicy
 from model.set_generator import SET_GENERATOR_ADDED_KEYS, SetGenerator, SetGeneratorConfig
@@ -126,23 +127,21 @@ def config_of(manifest: dict[str, Any], key: str, cls, path: str | Path):
     """The frozen config ``cls`` stored under ``configs[key]``; CheckpointError if absent or bad.
 
     An inference, data or set-generator config written before one of ``INFERENCE_ADDED_KEYS`` / ``DATA_ADDED_KEYS``
-    / ``SET_GENERATOR_ADDED_KEYS`` existed
-    reads that key as the value that is what the bundle did then; every other missing key is an error.
+    / ``SET_GENERATOR_ADDED_KEYS`` existed reads that key as the value that is what the bundle did then, and an
+    inference key of ``INFERENCE_RENAMED_KEYS`` as its new name; every other missing key is an error.
     """
-    added = {InferenceConfig: INFERENCE_ADDED_KEYS, DataConfig: DATA_ADDED_KEYS,
-             SetGeneratorConfig: SET_GENERATOR_ADDED_KEYS}.get(cls)
+    old_keys = {InferenceConfig: (INFERENCE_ADDED_KEYS, INFERENCE_RENAMED_KEYS), DataConfig: (DATA_ADDED_KEYS, None),
+                SetGeneratorConfig: (SET_GENERATOR_ADDED_KEYS, None)}.get(cls)
     try:
         data = manifest["configs"][key]
-        if cls is InferenceConfig and isinstance(data, dict):
-            data = {INFERENCE_RENAMED_KEYS.get(k, k): v for k, v in data.items()}
-        if added and isinstance(data, dict):
-            data = {**added, **data}
+        if old_keys and isinstance(data, dict):
+            data = with_old_keys(data, *old_keys)
         return from_dict(cls, data)
     except (KeyError, TypeError, ValueError) as err:
         raise CheckpointError(f"checkpoint {path}: bad or missing config {key!r} ({err})") from None
 
 
-def check_generator(inference: InferenceConfig, configs: dict[str, Any], path: str | Path) -> None:
+def check_default_engine(inference: InferenceConfig, configs: dict[str, Any], path: str | Path) -> None:
     """CheckpointError when the inference config names the set generator and the bundle has none."""
     if inference.default_engine == "set" and "set_generator" not in configs:
         raise CheckpointError(f"checkpoint {path}: inference default_engine 'set' needs a set generator in the bundle "
@@ -191,7 +190,7 @@ def load_model(path: str | Path) -> LoadedModel:
     if REACH_FILE in manifest["files"]:
         reach_cfg = config_of(manifest, "reach", ReachConfig, path)
         reach_tensors = load_tensors(path, manifest, REACH_FILE)
-    check_generator(inference, manifest["configs"], path)
+    check_default_engine(inference, manifest["configs"], path)
     set_generators = ()
     if "set_generator" in manifest["configs"]:
         cfg = config_of(manifest, "set_generator", SetGeneratorConfig, path)
@@ -223,7 +222,7 @@ def _updated_inference(manifest: dict[str, Any], changes: dict[str, Any], path: 
     inference = dataclasses.replace(current, **changes)
     if "policy" in manifest["configs"]:
         check_inference(inference, config_of(manifest, "policy", PolicyConfig, path), path)
-    check_generator(inference, manifest["configs"], path)
+    check_default_engine(inference, manifest["configs"], path)
     return to_dict(inference)
 
 

@@ -21,6 +21,14 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
+def with_old_keys(data: dict[str, Any], added: dict[str, Any],
+                  renamed: dict[str, str] | None = None) -> dict[str, Any]:
+    """A stored config of any version as today's keys: a ``renamed`` key under its new name, and a key ``added``
+    since it was written as the value that is what it did then (for ``from_dict``)."""
+    renamed = renamed or {}
+    return {**added, **{renamed.get(k, k): v for k, v in data.items()}}
+
+
 def from_dict(cls: type[T], data: dict[str, Any]) -> T:
     """Rebuild ``cls`` from a dict holding every field; unknown and missing keys are both errors.
 

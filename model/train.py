@@ -27,6 +27,7 @@ from model.config import (
     TrainConfig,
     from_dict,
     to_dict,
+    with_old_keys,
 )
 from model.data.augment import augment_recordings, jitter_recordings
 from model.data.reader import Recording
@@ -115,7 +116,7 @@ def read_train_config(data: dict) -> TrainConfig:
     key added since as what those bundles did (``TRAIN_RENAMED_KEYS``, ``TRAIN_ADDED_KEYS``); ValueError if bad."""
     if not isinstance(data, dict):
         raise ValueError(f"train_config must be a JSON object, got {type(data).__name__}")
-    return from_dict(TrainConfig, {**TRAIN_ADDED_KEYS, **{TRAIN_RENAMED_KEYS.get(k, k): v for k, v in data.items()}})
+    return from_dict(TrainConfig, with_old_keys(data, TRAIN_ADDED_KEYS, TRAIN_RENAMED_KEYS))
 
 
 def policy_windows(recordings: list[Recording], dc: DataConfig, train_context: str) -> Windows:
