@@ -87,9 +87,8 @@ def time_ours(checkpoint: str | None, agents: list[int], rounds: int) -> dict[st
 def _body(kind: str, agents: int, seed: int) -> dict:
     """The JSON of ``_request``'s request for ``POST /v1/forecast`` (the service's default guidance unless the
     kind sets one)."""
-    body = {"agents": [{"id": str(i), "history": h.tolist()} for i, h in enumerate(walkers(agents))],
+    return {"agents": [{"id": str(i), "history": h.tolist()} for i, h in enumerate(walkers(agents))],
             "num_samples": SAMPLES, "num_tokens": TOKENS, "seed": seed, **KINDS[kind]}
-    return body
 
 
 def time_http(checkpoint: str | None, agents: list[int], rounds: int, threads: int) -> dict[str, float]:
@@ -97,6 +96,8 @@ def time_http(checkpoint: str | None, agents: list[int], rounds: int, threads: i
     ``reachcast serve`` (default settings, ``threads`` torch threads) started for this and stopped after."""
     import httpx
 
+    # Here, not at import: the --baseline-src child runs this file with the other tree's model on PYTHONPATH, and
+    # this tree ahead of it on sys.path would time this tree twice.
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from model.forecaster import DEFAULT_CHECKPOINT
     from tests.serve_process import ServeProcess
