@@ -48,7 +48,9 @@ RUN if ! command -v python3 >/dev/null; then \
          && rm -rf /var/lib/apt/lists/* ;; esac \
     && useradd --system --uid 10001 --home-dir /nonexistent --shell /usr/sbin/nologin reachcast
 COPY --from=build /opt/venv /opt/venv
-ENV PATH=/opt/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
+# numba (the representatives' compiled kernels) keeps its machine code where the service user can write: the
+# warm-up compiles it once per container, before /readyz turns ready.
+ENV PATH=/opt/venv/bin:$PATH PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 NUMBA_CACHE_DIR=/tmp/numba-cache
 USER 10001:10001
 WORKDIR /tmp
 EXPOSE 8000

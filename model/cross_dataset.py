@@ -2,10 +2,14 @@
 
 For every set and horizon (8 -> 12, and 8 -> 24 where the tracks are long enough), every request kind
 (``request_kinds``: each engine of the model, with guidance where it can guide, with i.i.d. samples and with a
-draw of M) is sent as one request per group of agents (``seed`` 0) through ``Forecaster.forecast``. Scored:
-minADE/minFDE over the samples, each minimum taken separately, beside CV-S (constant velocity with N(0, 25°)
-heading noise, numpy seed 0) on the same windows; their ratio; the same by the last observed speed and, where the
-set has them (VRU), by behaviour. The mean over the scored sets counts each set once.
+draw of M) is sent as one request per group of agents through ``Forecaster.forecast``, once for each seed of
+``CheckSpec.seeds``. Scored: minADE/minFDE over the samples, each minimum taken separately, beside CV-S
+(constant velocity with N(0, 25°) heading noise, numpy seeded alike) on the same windows; their ratio; the same by
+the last observed speed and, where the set has them (VRU), by behaviour. Each agent's errors are averaged over
+the seeds before the ratios are taken; the spread is the standard deviation over the seeds of each seed's own
+ratio. It is wide: with 60-300 agents a set, one seed's mean over the three sets moves by about 0.02 from the
+next seed's, as much as most changes of a recipe, so a comparison on one seed says little.
+The mean over the scored sets counts each set once.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ class RequestKind:
 @dataclass(frozen=True)
 class CheckSpec:
     num_samples: int = 20
-    seed: int = 0  # every request's seed, and the CV-S noise's
+    seeds: tuple[int, ...] = (0, 1, 2)  # the requests' seeds (each request of a run has the same), and CV-S's
     draw: int = 200  # M of the draw rows
     max_agents: int = 300  # per set and horizon (VRU: all its windows)
 
@@ -54,10 +58,11 @@ def request_kinds(fc: Forecaster, draw: int) -> list[RequestKind]:
     return kinds
 
 
-def forecast_groups(fc: Forecaster, groups: list[AgentGroup], kind: RequestKind, spec: CheckSpec) -> np.ndarray:
-    """Samples (N, K, T, 2) of every agent of ``groups`` (one request each), in order."""
+def forecast_groups(fc: Forecaster, groups: list[AgentGroup], kind: RequestKind, spec: CheckSpec,
+                    seed: int) -> np.ndarray:
+    """Samples (N, K, T, 2) of every agent of ``groups`` (one request each, with ``seed``), in order."""
     tau = groups[0].future.shape[1] // fc.info.chunk_steps
-    requests = [SceneRequest(list(g.history), spec.num_samples, tau, kind.guidance_scale, spec.seed, draw=kind.draw,
+    requests = [SceneRequest(list(g.history), spec.num_samples, tau, kind.guidance_scale, seed, draw=kind.draw,
                              engine=kind.engine) for g in groups]
     out, batch, agents = [], [], 0
     for req in requests + [None]:
@@ -101,23 +106,37 @@ def breakdown(errors: tuple[np.ndarray, np.ndarray], cvs: tuple[np.ndarray, np.n
 
 
 def score_set(fc: Forecaster, groups: list[AgentGroup], kinds: list[RequestKind], spec: CheckSpec) -> dict:
-    """Every request kind on one set's groups at one horizon (the groups' future length)."""
+    """Every request kind on one set's groups at one horizon (the groups' future length), over the seeds."""
     history = np.concatenate([g.history for g in groups])
     truth = np.concatenate([g.future for g in groups])
     labels = np.asarray([label for g in groups for label in g.labels])
     bins = speed_bins(last_speeds(history, fc.info.dt))
-    cvs_samples = constant_velocity_sampled(history, truth.shape[1], spec.num_samples,
-                                            np.random.default_rng(spec.seed))
-    cvs = per_agent_errors(cvs_samples, truth)
+    cvs = [per_agent_errors(constant_velocity_sampled(history, truth.shape[1], spec.num_samples,
+                                                      np.random.default_rng(seed)), truth) for seed in spec.seeds]
     rows = {}
     for kind in kinds:
-        errors = per_agent_errors(forecast_groups(fc, groups, kind, spec), truth)
-        rows[kind.label] = {"kind": asdict(kind), **breakdown(errors, cvs, bins, labels)}
+        runs = [per_agent_errors(forecast_groups(fc, groups, kind, spec, seed), truth) for seed in spec.seeds]
+        each = [cell(*run, *c) for run, c in zip(runs, cvs)]  # each seed's own ratios, for the spread
+        rows[kind.label] = {"kind": asdict(kind), **breakdown(_seed_mean(runs), _seed_mean(cvs), bins, labels),
+                            "seed_ratios": [[c["ade_ratio"], c["fde_ratio"]] for c in each]}
+        rows[kind.label]["all"].update(_spread(rows[kind.label]["seed_ratios"]))
     return {"agents": len(history), "requests": len(groups), "rows": rows}
 
 
+def _seed_mean(runs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Each agent's minADE (N,) and minFDE (N,) averaged over the seeds' runs."""
+    return np.mean([r[0] for r in runs], 0), np.mean([r[1] for r in runs], 0)
+
+
+def _spread(ratios: list[list[float]]) -> dict:
+    """The standard deviation over the seeds of their minADE and minFDE ratios (0 for one seed)."""
+    sd = np.std(np.asarray(ratios, dtype=float), axis=0)
+    return {"ade_ratio_sd": float(sd[0]), "fde_ratio_sd": float(sd[1])}
+
+
 def mean_over_sets(results: dict) -> dict:
-    """Per horizon and request kind: the mean over the scored sets of their minADE and minFDE ratios to CV-S."""
+    """Per horizon and request kind: the mean over the scored sets of their minADE and minFDE ratios to CV-S, and
+    its spread (the standard deviation over the seeds of each seed's mean over the sets)."""
     out: dict[str, dict] = {}
     for horizon in map(str, HORIZONS):
         scored = [s["horizons"][horizon] for s in results.values() if horizon in s.get("horizons", {})
@@ -127,9 +146,11 @@ def mean_over_sets(results: dict) -> dict:
         out[horizon] = {}
         for label in scored[0]["rows"]:
             cells = [s["rows"][label]["all"] for s in scored]
+            per_seed = np.mean([s["rows"][label]["seed_ratios"] for s in scored], 0)  # (seeds, 2)
             out[horizon][label] = {"sets": len(cells),
                                    "ade_ratio": float(np.mean([c["ade_ratio"] for c in cells])),
-                                   "fde_ratio": float(np.mean([c["fde_ratio"] for c in cells]))}
+                                   "fde_ratio": float(np.mean([c["fde_ratio"] for c in cells])),
+                                   **_spread(per_seed.tolist())}
     return out
 
 

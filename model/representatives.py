@@ -27,7 +27,8 @@ Methods (every one deterministic: the same drawn samples, so the same seed, give
   the whole paths and leave the endpoints' spread to chance; this one covers both.
 - "swap-ade-fde": greedy-ade-fde's K, then swap passes on the same objective: each chosen sample in turn is
   replaced by the sample that lowers the objective most, if any does (a pass changes each at most once;
-  at most SWAP_PASSES passes, fewer once a pass changes nothing). The greedy build fixes its first picks
+  at most ``model.facility_location.SWAP_PASSES`` passes, fewer once a pass changes nothing). The greedy build
+  fixes its first picks
   before it knows the rest; the swaps undo the worst of those early choices. It chooses the same or a
   lower objective than greedy-ade-fde, for the cost of the passes.
 
@@ -41,6 +42,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from model.facility_location import ade_fde_distances, choose_all
+
 DEFAULT_METHOD = "k-medoids"  # the method of a bundle that names none ("none"), as GET /v1/model names it
 # how K are chosen from a set of samples
 METHODS = ("k-medoids", "k-means", "k-means-endpoint", "greedy-ade", "greedy-ade-fde", "swap-ade-fde")
@@ -49,9 +52,9 @@ ALL_METHODS = METHODS + tuple(m + FEASIBLE_SUFFIX for m in METHODS)
 FEASIBLE = 0.5  # a sample counts as feasible at or above this reachability feasibility
 MAX_ITERATIONS = 10  # k-medoids rounds at most; they settle in 2-4 on forecasts
 LLOYD_ROUNDS = 20  # k-means rounds at most
-SWAP_PASSES = 2  # swap-ade-fde's passes at most (each costs about what the greedy build does)
 KMEANS_SEED = 0  # the k-means++ generator's seed: a fixed one keeps the selection a function of the samples
 ADE_FDE = ("greedy-ade-fde", "swap-ade-fde")  # the methods whose objective takes both minima
+CHUNK_BYTES = 64 * 2 ** 20  # the ADE_FDE methods hold the (2, M, M) float64 distances of this many bytes of agents
 
 
 def method_named(setting: str) -> str:
@@ -94,51 +97,6 @@ def _step_distances(traj: np.ndarray, method: str,
     y = x if to is None else x[:, torch.from_numpy(np.asarray(to))]
     per_step = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
     return per_step.mean(0).numpy(), per_step[-1].numpy() if method in ADE_FDE else None
-
-
-def _greedy_build(dists: tuple[np.ndarray, ...], k: int) -> np.ndarray:
-    """k indices, each the sample that lowers the summed total distance to the nearest chosen one most.
-
-    dists: one (M, M) matrix per distance, each with its own nearest chosen one (greedy-ade passes its ADE,
-    greedy-ade-fde its ADE and FDE, as minADE and minFDE take their minima separately).
-    """
-    chosen = [int(np.argmin(sum(d.sum(1) for d in dists)))]
-    nearest = [d[chosen[0]].copy() for d in dists]
-    for _ in range(k - 1):
-        # (M,) what adding each candidate saves, over every distance
-        gain = sum(np.clip(n[None, :] - d, 0.0, None).sum(1) for n, d in zip(nearest, dists))
-        gain[chosen] = -1.0
-        nxt = int(np.argmax(gain))
-        chosen.append(nxt)
-        nearest = [np.minimum(n, d[nxt]) for n, d in zip(nearest, dists)]
-    return np.asarray(chosen)
-
-
-def _swap_passes(dists: tuple[np.ndarray, ...], chosen: np.ndarray) -> np.ndarray:
-    """The chosen indices (K,) after swap passes on the summed nearest-chosen distance of ``dists``.
-
-    Each chosen sample in turn is replaced by the unchosen one that lowers the objective most, if any lowers
-    it (by more than rounding): the objective with slot s swapped for candidate c is, per distance, the sum
-    over samples of min(nearest of the others, d[:, c]), so one (M, M) minimum scores every candidate.
-    In float32, which halves the cost of those minima; the tolerance is float32's.
-    """
-    dists = tuple(d.astype(np.float32) for d in dists)
-    chosen = chosen.copy()
-    for _ in range(SWAP_PASSES):
-        changed = False
-        for s in range(len(chosen)):
-            others = np.delete(chosen, s)
-            # (M,) per distance: what each sample is nearest to without slot s (inf when K = 1)
-            rest = [d[:, others].min(1) if len(others) else np.full(len(d), np.inf) for d in dists]
-            cost = sum(np.minimum(r[:, None], d).sum(0) for r, d in zip(rest, dists))  # (M,) per candidate
-            cost[others] = np.inf
-            best = int(np.argmin(cost))
-            if cost[best] < cost[chosen[s]] * (1.0 - 1e-5):
-                chosen[s] = best
-                changed = True
-        if not changed:
-            break
-    return chosen
 
 
 def _farthest_points(dist: np.ndarray, k: int) -> np.ndarray:
@@ -204,21 +162,47 @@ def _k_means(points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     return chosen, cluster
 
 
+def _choose_ade_fde(traj: np.ndarray, allowed: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarray]:
+    """An ADE_FDE method's K chosen indices (A, K) and every sample's nearest chosen one (A, M), for trajectories
+    (A, M, T, 2) and the samples each agent chooses among, ``allowed`` (A, M) bool (at least K each), which are
+    also the samples its objective counts."""
+    chosen, cluster = [], []
+    chunk = max(1, CHUNK_BYTES // (2 * traj.shape[1] ** 2 * 8))
+    for lo in range(0, len(traj), chunk):
+        dists = ade_fde_distances(traj[lo:lo + chunk])  # (A, 2, M, M)
+        picks = choose_all(dists, k, allowed[lo:lo + chunk], swap=method == "swap-ade-fde")
+        summed = dists[:, 0] + dists[:, 1]
+        near = np.take_along_axis(summed, picks[:, None, :], 2)  # (A, M, K)
+        chosen.append(picks)
+        cluster.append(near.argmin(2))  # every sample counts toward its nearest pick, allowed or not
+    return np.concatenate(chosen), np.concatenate(cluster)
+
+
 def _chosen(traj: np.ndarray, k: int, method: str) -> tuple[np.ndarray, np.ndarray]:
-    """One base method's K chosen indices (K,) and every sample's cluster (M,), for M > K samples."""
+    """One base method's K chosen indices (K,) and every sample's cluster (M,), for M > K samples (not ADE_FDE)."""
     if method == "k-medoids":
         dist = distances(traj, method)
         return _k_medoids(dist, _farthest_points(dist, k))
     if method == "greedy-ade":
         dist = distances(traj, method)
-        return _k_medoids(dist, _greedy_build((dist,), k))
-    if method in ADE_FDE:
-        ade, fde = _step_distances(traj, method)
-        chosen = _greedy_build((ade, fde), k)
-        if method == "swap-ade-fde":
-            chosen = _swap_passes((ade, fde), chosen)
-        return chosen, (ade + fde)[:, chosen].argmin(1)
+        return _k_medoids(dist, choose_all(dist[None, None], k, np.ones((1, len(traj)), bool), swap=False)[0])
     return _k_means(_steps(traj, method)[0].numpy(), k)
+
+
+def _allowed(feasibility: np.ndarray | None, k: int, m: int) -> np.ndarray | None:
+    """(M,) the feasible samples a "-feasible" method chooses among, or None where it chooses among all: without
+    reachable sets (feasibility None), when fewer than K are feasible, or when all are."""
+    if feasibility is None:
+        return None
+    ok = feasibility >= FEASIBLE
+    return ok if k <= ok.sum() < m else None
+
+
+def _weights(chosen: np.ndarray, cluster: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The chosen (..., K) sorted by their cluster's share of the M samples, and those shares (..., K)."""
+    counts = (cluster[..., None] == np.arange(k)).sum(-2)
+    order = np.argsort(-counts, axis=-1, kind="stable")
+    return np.take_along_axis(chosen, order, -1), np.take_along_axis(counts, order, -1) / cluster.shape[-1]
 
 
 def representatives(traj: np.ndarray, k: int, method: str = DEFAULT_METHOD,
@@ -232,30 +216,46 @@ def representatives(traj: np.ndarray, k: int, method: str = DEFAULT_METHOD,
     among all, as does a model without reachable sets), and weighs by all M.
     """
     m = len(traj)
+    _check(method, k, m)
+    if k == m:
+        return np.arange(m), np.full(m, 1.0 / m)
+    base = method.removesuffix(FEASIBLE_SUFFIX)
+    if base in ADE_FDE:  # the batched choice, for one agent
+        chosen, weights = choose(traj[None], None if feasibility is None else feasibility[None], k, method)
+        return chosen[0], weights[0]
+    ok = None if base == method else _allowed(feasibility, k, m)
+    if ok is not None:
+        chosen = np.nonzero(ok)[0][_chosen(traj[ok], k, base)[0]]
+        cluster = distances(traj, base, chosen).argmin(1)  # every sample counts toward its nearest pick
+    else:
+        chosen, cluster = _chosen(traj, k, base)
+    return _weights(chosen, cluster, k)
+
+
+def _check(method: str, k: int, m: int) -> None:
     if method not in ALL_METHODS:
         raise ValueError(f"unknown selection {method!r}; expected one of {ALL_METHODS}")
     if not 1 <= k <= m:
         raise ValueError(f"cannot choose {k} representatives of {m} samples")
-    if k == m:
-        return np.arange(m), np.full(m, 1.0 / m)
-    base = method.removesuffix(FEASIBLE_SUFFIX)
-    ok = None if feasibility is None or base == method else np.nonzero(feasibility >= FEASIBLE)[0]
-    if ok is not None and k <= len(ok) < m:
-        chosen = ok[_chosen(traj[ok], k, base)[0]]
-        cluster = distances(traj, base, chosen).argmin(1)  # every sample counts toward its nearest pick
-    else:
-        chosen, cluster = _chosen(traj, k, base)
-    counts = np.bincount(cluster, minlength=k)
-    order = np.argsort(-counts, kind="stable")
-    return chosen[order], counts[order] / m
 
 
 def choose(traj: np.ndarray, feasibility: np.ndarray | None, k: int,
            method: str = DEFAULT_METHOD) -> tuple[np.ndarray, np.ndarray]:
     """Indices (A, K) of every agent's representatives among trajectories (A, M, T, 2) and their weights (A, K);
-    feasibility (A, M), or None without reachable sets."""
-    picks = [representatives(t, k, method, None if feasibility is None else feasibility[a])
-             for a, t in enumerate(traj)]
+    feasibility (A, M), or None without reachable sets. The same as ``representatives`` agent by agent; the
+    ADE_FDE methods choose for all the agents at once."""
+    a, m = traj.shape[:2]
+    _check(method, k, m)
+    base = method.removesuffix(FEASIBLE_SUFFIX)
+    if base in ADE_FDE and k < m:
+        allowed = np.ones((a, m), bool)
+        if base != method and feasibility is not None:
+            for agent in range(a):
+                ok = _allowed(feasibility[agent], k, m)
+                allowed[agent] = True if ok is None else ok
+        return _weights(*_choose_ade_fde(traj, allowed, k, base), k)
+    picks = [representatives(t, k, method, None if feasibility is None else feasibility[agent])
+             for agent, t in enumerate(traj)]
     return np.stack([p[0] for p in picks]), np.stack([p[1] for p in picks])
 
 

@@ -56,6 +56,7 @@ class Row:
     folds: str = ""  # folder under --folds-root with one checkpoint per scene; "" for CV / CV-S
     guidance_scale: float = 0.0  # the requests' guidance scale
     train: str = ""  # the shell command that trains a missing fold (placeholders: see the rows file)
+    train_options: str = ""  # what the command's {options} stands for: the recipe change the row measures
     curve: bool = False  # drawn in the ADE-vs-horizon figure
     draw: int = 0  # samples drawn per agent, of which num_samples representatives are scored (0: i.i.d.)
     inference: dict = field(default_factory=dict)  # InferenceConfig fields overridden when the fold is loaded
@@ -118,7 +119,8 @@ def train_missing(args: argparse.Namespace, rows: list[Row]) -> None:
             if fold in done or present(fold) or not row.train:
                 continue
             cmd = row.train.format(data=args.data_dir, root=args.folds_root, out=Path(args.folds_root) / row.folds,
-                                   fold=fold, scene=scene, py=shlex.quote(sys.executable), threads=args.threads)
+                                   fold=fold, scene=scene, py=shlex.quote(sys.executable), threads=args.threads,
+                                   options=row.train_options)
             print(f"[train] {row.label} / {scene}: {cmd}", flush=True)
             rc = subprocess.run(cmd, shell=True, cwd=REPO, env=env).returncode
             done.add(fold)

@@ -203,11 +203,20 @@ def machine() -> str:
             f"(CPU capability {torch.backends.cpu.get_cpu_capability()})")
 
 
+def checkpoint_identity(path: str | None) -> str:
+    """The timed bundle's name and sha256 (the first 16 hex digits), as GET /v1/model reports them."""
+    from model.engines.registry import load_checkpoint
+    from model.forecaster import DEFAULT_CHECKPOINT
+
+    loaded = load_checkpoint(DEFAULT_CHECKPOINT if path is None else path)
+    return f"{loaded.manifest.get('name', '?')} ({loaded.identity[:16]})"
+
+
 def render(res: dict) -> str:
     meta, peer = res["meta"], res["peer_ms"]
     lines = ["# Speed against Trajectron++, in-process, same machine, same run", "",
              f"Command: `{meta['command']}`. Machine: {meta['machine']}. Date: {meta['date']} (commit "
-             f"{meta['commit']}). Threads: {meta['threads']}. Load average at start {meta['load_start']}, at end "
+             f"{meta['commit']}, checkpoint {meta.get('checkpoint', '?')}). Threads: {meta['threads']}. Load average at start {meta['load_start']}, at end "
              f"{meta['load_end']}. fp32 matmul peak measured in this run: {res['peak_gflops']:.0f} GFLOP/s.", "",
              "p50 ms per call, the median over the alternating repetitions; ratio = peer ms / ours ms "
              "(above 1: ours is faster). Achieved: GFLOP per call / p50, as a share of the fp32 peak.", "",
@@ -292,6 +301,7 @@ def main() -> None:
            "profile": top_ops(args.checkpoint, max(args.agents)),
            "meta": {"command": "python scripts/benchmark_speed.py " + " ".join(sys.argv[1:]), "machine": machine(),
                     "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="minutes"), "commit": commit,
+                    "checkpoint": checkpoint_identity(args.checkpoint),
                     "threads": args.threads, "load_start": [round(x, 2) for x in load],
                     "load_end": [round(x, 2) for x in os.getloadavg()]}}
     args.out_dir.mkdir(parents=True, exist_ok=True)

@@ -45,7 +45,7 @@ def _add_unseen_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("the cross-dataset check (--unseen; data/unseen/SOURCE.md gives its sampling rule)")
     g.add_argument("--unseen", action="store_true",
                    help="score the unseen sets instead of ETH/UCY: every engine, i.i.d. and with a draw, by speed "
-                   "bin and behaviour, at 8->12 and 8->24 (--num-samples and --seed apply; --out gets the JSON, "
+                   "bin and behaviour, at 8->12 and 8->24 (--num-samples and --seeds apply; --out gets the JSON, "
                    "and the markdown table beside it as .md)")
     g.add_argument("--unseen-dir", default=str(DEFAULT_UNSEEN_DIR),
                    help="folder of the sets (arxiepiskopi1/, citr/, vru/); a set it lacks is read from the "
@@ -54,6 +54,9 @@ def _add_unseen_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-agents", type=int, default=CheckSpec.max_agents,
                    help="instants are taken, in a shuffled order, until this many agents (VRU: all its windows)")
     g.add_argument("--unseen-draw", type=int, default=CheckSpec.draw, help="M of the rows with a draw")
+    g.add_argument("--seeds", type=int, nargs="+", default=list(CheckSpec.seeds),
+                   help="the requests' seeds: each agent's errors are averaged over them, and the spread over them "
+                   "is reported (one seed's mean moves by about 0.02 from the next one's)")
 
 
 METRIC_HEADER = ("| windows | minADE@K (m) | minFDE@K (m) | MM (m) | sample feas | GT feas "
@@ -144,8 +147,11 @@ def run_unseen(args: argparse.Namespace) -> int:
 
     if args.max_agents < 1 or args.num_samples < 1 or args.unseen_draw < args.num_samples:
         raise ValueError("--max-agents and --num-samples must be >= 1, and --unseen-draw >= --num-samples")
+    if len(set(args.seeds)) != len(args.seeds):
+        raise ValueError(f"--seeds must differ, got {args.seeds}")
     fc = load_forecaster(args.checkpoint)
-    spec = CheckSpec(num_samples=args.num_samples, seed=args.seed, draw=args.unseen_draw, max_agents=args.max_agents)
+    spec = CheckSpec(num_samples=args.num_samples, seeds=tuple(args.seeds), draw=args.unseen_draw,
+                     max_agents=args.max_agents)
     log = (lambda _: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
     started = time.time()
     result = run_check(fc, args.unseen_dir, tuple(args.sets), spec, log)
@@ -172,6 +178,12 @@ def _ratio_cell(c: dict) -> str:
     return f"{_pair(c.get('ade_ratio'), c.get('fde_ratio'))} ({c['agents']})" if c["agents"] else "– (0)"
 
 
+def _sd(c: dict) -> str:
+    """" ± sd/sd" over the seeds, or nothing for one seed (or a result written before the seeds)."""
+    sd = c.get("ade_ratio_sd"), c.get("fde_ratio_sd")
+    return f" ± {_pair(*sd)}" if None not in sd and any(sd) else ""
+
+
 def unseen_markdown(result: dict) -> str:
     """The check's tables: per horizon, each set and request kind (overall and by speed bin), the mean over the
     sets, and each set's behaviours where it has them (VRU)."""
@@ -180,10 +192,12 @@ def unseen_markdown(result: dict) -> str:
     spec, ck, run = result["spec"], result.get("checkpoint", {}), result.get("run", {})
     lines = [f"`{run['command']}` ({run['date']}, {run['seconds']} s, {run['torch_threads']} torch threads)", ""] \
         if run else []
-    lines += [f"Checkpoint {ck.get('name', '?')} ({str(ck.get('sha256', ''))[:16]}). Requests: seed {spec['seed']}, "
-             f"{spec['num_samples']} samples, one per instant; at most {spec['max_agents']} agents a set; CV-S "
-             f"numpy seed {spec['seed']}. Ratio cells: the model's minADE/minFDE over CV-S's on the same agents "
-             "(agents)."]
+    seeds = ", ".join(map(str, spec["seeds"]))
+    lines += [f"Checkpoint {ck.get('name', '?')} ({str(ck.get('sha256', ''))[:16]}). Requests: seeds {seeds} (CV-S "
+              f"numpy seeded alike), {spec['num_samples']} samples, one per instant; at most {spec['max_agents']} "
+              "agents a set. Ratio cells: the model's minADE/minFDE over CV-S's on the same agents (agents), each "
+              "agent's errors averaged over the seeds; ± the standard deviation over the seeds of each seed's "
+              "ratio."]
     lines += [f"- {name}: skipped ({s['skipped']})" for name, s in result["sets"].items() if "skipped" in s]
     for horizon in map(str, HORIZONS):
         lines += _horizon_tables(result, horizon)
@@ -205,12 +219,13 @@ def _horizon_tables(result: dict, horizon: str) -> list[str]:
         for label, r in h["rows"].items():
             a = r["all"]
             rows.append(f"| {name} ({h['agents']}) | {label} | {_pair(a['ade'], a['fde'], 3)} | "
-                        f"{_pair(a['cvs_ade'], a['cvs_fde'], 3)} | **{_pair(a['ade_ratio'], a['fde_ratio'])}** | "
+                        f"{_pair(a['cvs_ade'], a['cvs_fde'], 3)} | **{_pair(a['ade_ratio'], a['fde_ratio'])}**"
+                        f"{_sd(a)} | "
                         + " | ".join(_ratio_cell(r["speed"][b]) for b in bins) + " |")
         behaviour_tables += _behaviour_table(name, horizon, h["rows"])
     if not rows:
         return []
-    means = [f"| mean of {m['sets']} sets | {label} | | | **{_pair(m['ade_ratio'], m['fde_ratio'])}** |"
+    means = [f"| mean of {m['sets']} sets | {label} | | | **{_pair(m['ade_ratio'], m['fde_ratio'])}**{_sd(m)} |"
              + " |" * len(bins) for label, m in result["mean"].get(horizon, {}).items()]
     head = ("| set (agents) | request | minADE/minFDE (m) | CV-S (m) | model/CV-S | "
             + " | ".join(f"last speed {b}" for b in bins) + " |")

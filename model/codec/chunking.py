@@ -77,16 +77,14 @@ def unique_objects(items: list) -> tuple[list, np.ndarray]:
     """The distinct objects of ``items`` (by identity, first-seen order) and, per item, its index among them.
 
     A forecast lists each agent's history once per sample, as the same array object; per-history work
-    is then done once per agent.
+    is then done once per agent. Vectorised over the ids: a draw of 200 lists each history 200 times.
     """
-    first: dict[int, int] = {}
-    uniq, inverse = [], np.empty(len(items), np.int64)
-    for i, item in enumerate(items):
-        j = first.setdefault(id(item), len(uniq))
-        if j == len(uniq):
-            uniq.append(item)
-        inverse[i] = j
-    return uniq, inverse
+    ids = np.fromiter(map(id, items), np.int64, len(items))
+    _, first, inverse = np.unique(ids, return_index=True, return_inverse=True)  # sorted by id
+    order = np.argsort(first)  # the distinct objects in first-seen order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return [items[i] for i in first[order]], rank[inverse.reshape(-1)]
 
 
 def decode_from(frame: tuple[np.ndarray, np.ndarray, np.ndarray], tokens: np.ndarray, table: np.ndarray,

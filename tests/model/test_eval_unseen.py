@@ -12,7 +12,7 @@ import pytest
 from model.cli.main import main
 from model.data.unseen import find_set, load_set, speed_bin_names
 
-AGENTS, DRAW = 24, 40
+AGENTS, DRAW, SEEDS = 24, 40, (3, 5)
 
 
 def _line(rng, n, speed, dt):
@@ -52,7 +52,7 @@ def result(tmp_path_factory):
     _write_sets(root, np.random.default_rng(0))
     out = root / "out" / "unseen.json"
     assert main(["eval", "--unseen", "--unseen-dir", str(root), "--max-agents", str(AGENTS),
-                 "--unseen-draw", str(DRAW), "--out", str(out), "--quiet"]) == 0
+                 "--unseen-draw", str(DRAW), "--out", str(out), "--quiet", "--seeds", *map(str, SEEDS)]) == 0
     return json.loads(out.read_text()), out.with_suffix(".md").read_text(), root
 
 
@@ -106,3 +106,32 @@ def test_a_missing_set_is_skipped_saying_where_it_was_looked_for(tmp_path, resul
     _, _, root = result
     groups = load_set("citr", root / "citr", 8, 12, max_agents=10 ** 6)
     assert sum(len(g.history) for g in groups) > 2 * 420 / 12  # a window may start at any frame, not every 12th
+
+
+def test_each_seed_is_a_run_of_its_own_and_the_spread_is_over_them(result, tmp_path):
+    payload, table, root = result
+    rows = payload["sets"]["vru"]["horizons"]["12"]["rows"]
+    for row in rows.values():
+        ratios = np.asarray(row["seed_ratios"])
+        assert ratios.shape == (len(SEEDS), 2)
+        assert row["all"]["ade_ratio_sd"] == pytest.approx(ratios[:, 0].std())
+        assert row["all"]["fde_ratio_sd"] == pytest.approx(ratios[:, 1].std())
+    assert rows["set"]["seed_ratios"][0] != rows["set"]["seed_ratios"][1]  # the seeds draw other samples
+    mean = payload["mean"]["12"]["set"]
+    per_seed = np.mean([payload["sets"][n]["horizons"]["12"]["rows"]["set"]["seed_ratios"]
+                        for n in ("arxiepiskopi1", "citr", "vru")], 0)
+    assert mean["ade_ratio_sd"] == pytest.approx(per_seed[:, 0].std()) and mean["ade_ratio_sd"] > 0
+    assert "± " in table
+    # one seed alone gives what that seed gave among several
+    out = tmp_path / "one.json"
+    assert main(["eval", "--unseen", "--unseen-dir", str(root), "--max-agents", str(AGENTS), "--sets", "vru",
+                 "--unseen-draw", str(DRAW), "--out", str(out), "--quiet", "--seeds", str(SEEDS[1])]) == 0
+    alone = json.loads(out.read_text())["sets"]["vru"]["horizons"]["12"]["rows"]
+    for label, row in alone.items():
+        assert row["seed_ratios"] == [pytest.approx(rows[label]["seed_ratios"][1], rel=1e-12)]
+        assert row["all"]["ade_ratio"] == pytest.approx(rows[label]["seed_ratios"][1][0], rel=1e-12)
+
+
+def test_repeated_seeds_are_refused(tmp_path, capsys):
+    assert main(["eval", "--unseen", "--unseen-dir", str(tmp_path), "--seeds", "1", "1", "--quiet"]) == 2
+    assert "--seeds must differ" in capsys.readouterr().err

@@ -1,0 +1,152 @@
+"""The compiled loops of ``model.facility_location`` (numba; imported by it on first use, never at start-up).
+
+Module-level functions, so that numba's on-disk cache (``cache=True``) keeps their machine code between runs.
+"""
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def nearest_two(dists, chosen, n1, slot, n2):
+    """Per distance and sample: its nearest chosen distance, that one's slot, and the second nearest."""
+    for d in range(dists.shape[0]):
+        for i in range(dists.shape[1]):
+            first, second, where = np.inf, np.inf, 0
+            for s in range(len(chosen)):
+                v = dists[d, chosen[s], i]
+                if v < first:
+                    second, first, where = first, v, s
+                elif v < second:
+                    second = v
+            n1[d, i], slot[d, i], n2[d, i] = first, where, second
+
+
+@njit(cache=True)
+def with_nearest(dists, n1, counted, out):
+    """out[c]: the objective with candidate c added to the chosen (nearest distances n1)."""
+    out[:] = 0.0
+    for d in range(dists.shape[0]):
+        for i in range(dists.shape[1]):
+            if counted[i]:
+                row, near = dists[d, i], n1[d, i]
+                for c in range(len(out)):
+                    out[c] += min(near, row[c])
+
+
+@njit(cache=True)
+def greedy(dists, k, counted, candidate):
+    """(k,) the greedy build on dists (D, M, M); counted, candidate (M,) bool."""
+    n_d, m = dists.shape[0], dists.shape[1]
+    chosen = np.empty(k, np.int64)
+    taken = ~candidate
+    total = np.zeros(m)
+    for d in range(n_d):
+        for i in range(m):
+            if counted[i]:
+                row = dists[d, i]
+                for c in range(m):
+                    total[c] += row[c]
+    best, value = -1, np.inf
+    for c in range(m):
+        if not taken[c] and total[c] < value:
+            best, value = c, total[c]
+    chosen[0], taken[best] = best, True
+    nearest = np.empty((n_d, m))
+    gain = np.zeros(m)  # what adding each candidate saves
+    for d in range(n_d):
+        for i in range(m):
+            nearest[d, i] = dists[d, best, i]
+            if counted[i]:
+                row, near = dists[d, i], nearest[d, i]
+                for c in range(m):
+                    if row[c] < near:
+                        gain[c] += near - row[c]
+    for j in range(1, k):
+        best, value = -1, -np.inf
+        for c in range(m):
+            if not taken[c] and gain[c] > value:
+                best, value = c, gain[c]
+        chosen[j], taken[best] = best, True
+        for d in range(n_d):  # the gains lose what the samples now nearest to best contributed
+            for i in range(m):
+                new = dists[d, best, i]
+                old = nearest[d, i]
+                if new < old:
+                    nearest[d, i] = new
+                    if counted[i]:
+                        row = dists[d, i]
+                        for c in range(m):
+                            if row[c] < old:
+                                gain[c] -= old - max(row[c], new)
+    return chosen
+
+
+@njit(cache=True)
+def swaps(dists, chosen, counted, candidate, passes, tolerance):
+    """chosen (K,) after at most ``passes`` swap passes (in place, and returned)."""
+    n_d, m, k = dists.shape[0], dists.shape[1], len(chosen)
+    n1, n2 = np.empty((n_d, m)), np.empty((n_d, m))
+    slot = np.empty((n_d, m), np.int64)
+    added, cost = np.empty(m), np.empty(m)
+    taken = np.zeros(m, np.bool_)
+    for _ in range(passes):
+        changed = False
+        nearest_two(dists, chosen, n1, slot, n2)
+        with_nearest(dists, n1, counted, added)
+        for s in range(k):
+            cost[:] = added
+            for d in range(n_d):  # the samples nearest to slot s fall back to their second nearest
+                for i in range(m):
+                    if counted[i] and slot[d, i] == s:
+                        row, first, second = dists[d, i], n1[d, i], n2[d, i]
+                        for c in range(m):
+                            cost[c] += min(second, row[c]) - min(first, row[c])
+            current = cost[chosen[s]]
+            taken[:] = False
+            for j in range(k):
+                taken[chosen[j]] = True
+            best, value = -1, np.inf
+            for c in range(m):
+                if candidate[c] and not taken[c] and cost[c] < value:
+                    best, value = c, cost[c]
+            if best >= 0 and value < current * (1.0 - tolerance):
+                chosen[s] = best
+                changed = True
+                nearest_two(dists, chosen, n1, slot, n2)
+                with_nearest(dists, n1, counted, added)
+        if not changed:
+            break
+    return chosen
+
+
+@njit(cache=True)
+def choose_all(dists, k, allowed, swap, passes, tolerance):
+    """(A, k): each agent's greedy build on dists (A, D, M, M) among allowed (A, M), then its swaps if ``swap``."""
+    out = np.empty((dists.shape[0], k), np.int64)
+    for a in range(dists.shape[0]):
+        chosen = greedy(dists[a], k, allowed[a], allowed[a])
+        if swap:
+            chosen = swaps(dists[a], chosen, allowed[a], allowed[a], passes, tolerance)
+        out[a] = chosen
+    return out
+
+
+@njit(cache=True)
+def ade_fde(points):
+    """points (A, T, 2, M): each step's coordinates of every sample, so that the inner loop runs along M."""
+    a, t, m = points.shape[0], points.shape[1], points.shape[3]
+    out = np.zeros((a, 2, m, m))
+    for g in range(a):
+        for i in range(m):
+            total, final = out[g, 0, i], out[g, 1, i]
+            for s in range(t):
+                x, y, xi, yi = points[g, s, 0], points[g, s, 1], points[g, s, 0, i], points[g, s, 1, i]
+                for j in range(i + 1, m):
+                    dx, dy = x[j] - xi, y[j] - yi
+                    final[j] = np.sqrt(dx * dx + dy * dy)  # the last step's stays
+                    total[j] += final[j]
+            for j in range(i + 1, m):
+                total[j] /= t
+                out[g, 0, j, i], out[g, 1, j, i] = total[j], final[j]
+    return out
