@@ -216,7 +216,8 @@ def render(res: dict) -> str:
     meta, peer = res["meta"], res["peer_ms"]
     lines = ["# Speed against Trajectron++, in-process, same machine, same run", "",
              f"Command: `{meta['command']}`. Machine: {meta['machine']}. Date: {meta['date']} (commit "
-             f"{meta['commit']}, checkpoint {meta.get('checkpoint', '?')}). Threads: {meta['threads']}. Load average at start {meta['load_start']}, at end "
+             f"{meta['commit']}, checkpoint {meta.get('checkpoint', '?')}). Threads: {meta['threads']}. "
+             f"Load average at start {meta['load_start']}, at end "
              f"{meta['load_end']}. fp32 matmul peak measured in this run: {res['peak_gflops']:.0f} GFLOP/s.", "",
              "p50 ms per call, the median over the alternating repetitions; ratio = peer ms / ours ms "
              "(above 1: ours is faster). Achieved: GFLOP per call / p50, as a share of the fp32 peak.", "",

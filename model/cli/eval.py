@@ -158,7 +158,8 @@ def run_unseen(args: argparse.Namespace) -> int:
     result["checkpoint"] = {"name": fc.info.name, "sha256": fc.info.checkpoint_sha256}
     result["run"] = {"command": shlex.join(["reachcast", *getattr(args, "argv", ["eval", "--unseen"])]),
                      "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                     "seconds": round(time.time() - started), "torch_threads": torch.get_num_threads()}
+                     "seconds": round(time.time() - started), "torch_threads": torch.get_num_threads(),
+                     "machine": _machine()}
     table = unseen_markdown(result)
     print(table)
     if args.out:
@@ -168,6 +169,20 @@ def run_unseen(args: argparse.Namespace) -> int:
         out.with_suffix(".md").write_text(table + "\n")
         print(f"results written to {out} and {out.with_suffix('.md')}")
     return 0
+
+
+def _machine() -> str:
+    """The CPU and its core count, for the results' header."""
+    import os
+    import platform
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo", encoding="utf-8")
+                   if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return f"{cpu}, {os.cpu_count()} cores"
 
 
 def _pair(a: float | None, b: float | None, digits: int = 2) -> str:
@@ -190,8 +205,9 @@ def unseen_markdown(result: dict) -> str:
     from model.cross_dataset import HORIZONS
 
     spec, ck, run = result["spec"], result.get("checkpoint", {}), result.get("run", {})
-    lines = [f"`{run['command']}` ({run['date']}, {run['seconds']} s, {run['torch_threads']} torch threads)", ""] \
-        if run else []
+    where = "".join(f", {k} {run[k]}" for k in ("machine", "commit") if k in run)
+    lines = [f"`{run['command']}` ({run['date']}, {run['seconds']} s, {run['torch_threads']} torch threads{where})",
+             ""] if run else []
     seeds = ", ".join(map(str, spec["seeds"]))
     lines += [f"Checkpoint {ck.get('name', '?')} ({str(ck.get('sha256', ''))[:16]}). Requests: seeds {seeds} (CV-S "
               f"numpy seeded alike), {spec['num_samples']} samples, one per instant; at most {spec['max_agents']} "

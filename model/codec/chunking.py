@@ -164,6 +164,8 @@ def _best_per_item(sq: np.ndarray, cost: np.ndarray, scale_sq: np.ndarray, n: in
     width = min(beam, sq.shape[1])
     if width >= sq.shape[1]:
         top = np.tile(np.arange(sq.shape[1]), (sq.shape[0], 1))
+    elif width == 1:  # the greedy search (the set engine's beam): a row's minimum, without a selection's sort
+        top = sq.argmin(1)[:, None]
     elif sq.size > SMALL_SEARCH:  # torch's top-k: a partial selection numpy's argpartition does several times slower
         top = torch.topk(torch.from_numpy(sq), width, dim=1, largest=False, sorted=True).indices.numpy()
     else:  # below it, a torch call costs more than the selection itself
