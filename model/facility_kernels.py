@@ -132,21 +132,30 @@ def choose_all(dists, k, allowed, swap, passes, tolerance):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def ade_fde(points):
-    """points (A, T, 2, M): each step's coordinates of every sample, so that the inner loop runs along M."""
+    """points (A, T, 2, M): each step's coordinates of every sample, so that the inner loops run along M.
+
+    Every pair is computed twice (both triangles): the plain loops along a row vectorise (four square roots at a
+    time on AVX2), which a loop over one triangle's shrinking rows did not. Each sum runs over the steps in order.
+    """
     a, t, m = points.shape[0], points.shape[1], points.shape[3]
     out = np.zeros((a, 2, m, m))
     for g in range(a):
-        for i in range(m):
-            total, final = out[g, 0, i], out[g, 1, i]
-            for s in range(t):
-                x, y, xi, yi = points[g, s, 0], points[g, s, 1], points[g, s, 0, i], points[g, s, 1, i]
-                for j in range(i + 1, m):
+        total, final = out[g, 0], out[g, 1]
+        for s in range(t):
+            x, y = points[g, s, 0], points[g, s, 1]
+            for i in range(m):
+                xi, yi, row = x[i], y[i], total[i]
+                for j in range(m):
                     dx, dy = x[j] - xi, y[j] - yi
-                    final[j] = np.sqrt(dx * dx + dy * dy)  # the last step's stays
-                    total[j] += final[j]
-            for j in range(i + 1, m):
-                total[j] /= t
-                out[g, 0, j, i], out[g, 1, j, i] = total[j], final[j]
+                    row[j] += np.sqrt(dx * dx + dy * dy)
+                if s == t - 1:  # the FDE
+                    row = final[i]
+                    for j in range(m):
+                        dx, dy = x[j] - xi, y[j] - yi
+                        row[j] = np.sqrt(dx * dx + dy * dy)
+        for i in range(m):
+            for j in range(m):
+                total[i, j] /= t
     return out

@@ -166,7 +166,7 @@ def _choose_ade_fde(traj: np.ndarray, allowed: np.ndarray, k: int, method: str) 
     """An ADE_FDE method's K chosen indices (A, K) and every sample's nearest chosen one (A, M), for trajectories
     (A, M, T, 2) and the samples each agent chooses among, ``allowed`` (A, M) bool (at least K each), which are
     also the samples its objective counts."""
-    chosen, cluster = [], []
+    chosen, cluster = [np.zeros((0, k), np.int64)], [np.zeros((0, traj.shape[1]), np.int64)]  # for 0 agents
     chunk = max(1, CHUNK_BYTES // (2 * traj.shape[1] ** 2 * 8))
     for lo in range(0, len(traj), chunk):
         dists = ade_fde_distances(traj[lo:lo + chunk])  # (A, 2, M, M)
