@@ -8,6 +8,35 @@ from numba import njit
 
 
 @njit(cache=True)
+def first_near_min(values, allowed, tie):
+    """The lowest allowed index whose value is within ``tie`` (relative) of the allowed minimum; -1 if none.
+
+    Near-ties go to the lowest index, so that draws that differ in their last bits (a matmul on another number of
+    threads) choose the same samples."""
+    low = np.inf
+    for c in range(len(values)):
+        if allowed[c] and values[c] < low:
+            low = values[c]
+    for c in range(len(values)):
+        if allowed[c] and values[c] <= low + tie * abs(low):
+            return c
+    return -1
+
+
+@njit(cache=True)
+def first_near_max(values, allowed, tie):
+    """The lowest allowed index whose value is within ``tie`` (relative) of the allowed maximum; -1 if none."""
+    high = -np.inf
+    for c in range(len(values)):
+        if allowed[c] and values[c] > high:
+            high = values[c]
+    for c in range(len(values)):
+        if allowed[c] and values[c] >= high - tie * abs(high):
+            return c
+    return -1
+
+
+@njit(cache=True)
 def nearest_two(dists, chosen, n1, slot, n2):
     """Per distance and sample: its nearest chosen distance, that one's slot, and the second nearest."""
     for d in range(dists.shape[0]):
@@ -35,7 +64,7 @@ def with_nearest(dists, n1, counted, out):
 
 
 @njit(cache=True)
-def greedy(dists, k, counted, candidate):
+def greedy(dists, k, counted, candidate, tie):
     """(k,) the greedy build on dists (D, M, M); counted, candidate (M,) bool."""
     n_d, m = dists.shape[0], dists.shape[1]
     chosen = np.empty(k, np.int64)
@@ -47,10 +76,7 @@ def greedy(dists, k, counted, candidate):
                 row = dists[d, i]
                 for c in range(m):
                     total[c] += row[c]
-    best, value = -1, np.inf
-    for c in range(m):
-        if not taken[c] and total[c] < value:
-            best, value = c, total[c]
+    best = first_near_min(total, ~taken, tie)
     chosen[0], taken[best] = best, True
     nearest = np.empty((n_d, m))
     gain = np.zeros(m)  # what adding each candidate saves
@@ -63,10 +89,7 @@ def greedy(dists, k, counted, candidate):
                     if row[c] < near:
                         gain[c] += near - row[c]
     for j in range(1, k):
-        best, value = -1, -np.inf
-        for c in range(m):
-            if not taken[c] and gain[c] > value:
-                best, value = c, gain[c]
+        best = first_near_max(gain, ~taken, tie)
         chosen[j], taken[best] = best, True
         for d in range(n_d):  # the gains lose what the samples now nearest to best contributed
             for i in range(m):
@@ -83,7 +106,7 @@ def greedy(dists, k, counted, candidate):
 
 
 @njit(cache=True)
-def swaps(dists, chosen, counted, candidate, passes, tolerance):
+def swaps(dists, chosen, counted, candidate, passes, tolerance, tie):
     """chosen (K,) after at most ``passes`` swap passes (in place, and returned)."""
     n_d, m, k = dists.shape[0], dists.shape[1], len(chosen)
     n1, n2 = np.empty((n_d, m)), np.empty((n_d, m))
@@ -106,11 +129,8 @@ def swaps(dists, chosen, counted, candidate, passes, tolerance):
             taken[:] = False
             for j in range(k):
                 taken[chosen[j]] = True
-            best, value = -1, np.inf
-            for c in range(m):
-                if candidate[c] and not taken[c] and cost[c] < value:
-                    best, value = c, cost[c]
-            if best >= 0 and value < current * (1.0 - tolerance):
+            best = first_near_min(cost, candidate & ~taken, tie)
+            if best >= 0 and cost[best] < current * (1.0 - tolerance):
                 chosen[s] = best
                 changed = True
                 nearest_two(dists, chosen, n1, slot, n2)
@@ -121,13 +141,13 @@ def swaps(dists, chosen, counted, candidate, passes, tolerance):
 
 
 @njit(cache=True)
-def choose_all(dists, k, allowed, swap, passes, tolerance):
+def choose_all(dists, k, allowed, swap, passes, tolerance, tie):
     """(A, k): each agent's greedy build on dists (A, D, M, M) among allowed (A, M), then its swaps if ``swap``."""
     out = np.empty((dists.shape[0], k), np.int64)
     for a in range(dists.shape[0]):
-        chosen = greedy(dists[a], k, allowed[a], allowed[a])
+        chosen = greedy(dists[a], k, allowed[a], allowed[a], tie)
         if swap:
-            chosen = swaps(dists[a], chosen, allowed[a], allowed[a], passes, tolerance)
+            chosen = swaps(dists[a], chosen, allowed[a], allowed[a], passes, tolerance, tie)
         out[a] = chosen
     return out
 

@@ -16,7 +16,8 @@ numpy calls each):
   to that slot, so a pass reads each row about once, plus once more after each swap.
 
 Samples can be left out of the objective (``counted``) and out of the candidates (``candidate``), which is how
-the "-feasible" methods choose among feasible samples only. Float64 throughout; ties go to the lowest index.
+the "-feasible" methods choose among feasible samples only. Float64 throughout; candidates within TIE_TOLERANCE
+of the best are tied, and ties go to the lowest index.
 The distance matrices are symmetric (``ade_fde_distances``, of a set to itself), so rows stand for columns.
 """
 
@@ -28,6 +29,9 @@ import numpy as np
 
 SWAP_PASSES = 2  # swap passes at most; fewer once a pass changes nothing
 SWAP_TOLERANCE = 1e-5  # a swap must lower the objective by more than this share (rounding is not a gain)
+# Candidates within this share of the best count as tied, and the lowest index wins: draws that differ in their last
+# bits (a matmul on another number of threads) then choose the same samples.
+TIE_TOLERANCE = 1e-6
 
 
 def ade_fde_distances(traj: np.ndarray) -> np.ndarray:
@@ -42,7 +46,8 @@ def choose_all(dists: np.ndarray, k: int, allowed: np.ndarray, swap: bool) -> np
     samples each agent chooses among and counts (at least k each); swap: run the swap passes after the build.
     """
     return _kernels().choose_all(np.ascontiguousarray(dists, dtype=np.float64), k,
-                                 np.ascontiguousarray(allowed, dtype=np.bool_), swap, SWAP_PASSES, SWAP_TOLERANCE)
+                                 np.ascontiguousarray(allowed, dtype=np.bool_), swap, SWAP_PASSES, SWAP_TOLERANCE,
+                                 TIE_TOLERANCE)
 
 
 @cache

@@ -54,7 +54,7 @@ def test_the_greedy_build_adds_the_sample_that_lowers_the_objective_most(seed):
         # equal objectives at every prefix: ties between candidates may fall either way
         for j in range(1, 6):
             assert _objective(dists[a], got[a, :j], allowed[a]) == pytest.approx(
-                _objective(dists[a], ref[:j], allowed[a]), rel=1e-12)
+                _objective(dists[a], ref[:j], allowed[a]), rel=1e-5)  # near-ties (TIE_TOLERANCE)
         assert allowed[a, got[a]].all() and len(set(got[a])) == 5
 
 
@@ -86,3 +86,13 @@ def test_one_chosen_sample_is_the_allowed_medoid():
     ok = np.nonzero(allowed[0])[0]
     totals = dists[0][:, ok][:, :, ok].sum((0, 1))  # each allowed candidate's summed distance to the allowed
     assert got == ok[np.argmin(totals)]
+
+
+def test_draws_that_differ_in_their_last_bits_choose_the_same_samples():
+    rng = np.random.default_rng(0)  # a seed whose exact ties (the duplicate) fall apart without the tie rule
+    traj = _trajectories(rng, 4, 60, 12)
+    shaken = traj + rng.normal(0, 1e-7, traj.shape)  # what a matmul on another number of threads changes
+    allowed = np.ones((4, 60), bool)
+    for swap in (False, True):
+        np.testing.assert_array_equal(choose_all(ade_fde_distances(traj), 8, allowed, swap),
+                                      choose_all(ade_fde_distances(shaken), 8, allowed, swap))
