@@ -53,7 +53,7 @@ def nearest_two(dists, chosen, n1, slot, n2):
 
 @njit(cache=True)
 def with_nearest(dists, n1, counted, out):
-    """out[c]: the objective with candidate c added to the chosen (nearest distances n1)."""
+    """out[c]: the objective over the counted samples with candidate c added to the chosen (nearest distances n1)."""
     out[:] = 0.0
     for d in range(dists.shape[0]):
         for i in range(dists.shape[1]):
@@ -64,40 +64,40 @@ def with_nearest(dists, n1, counted, out):
 
 
 @njit(cache=True)
-def greedy(dists, k, counted, candidate, tie):
-    """(k,) the greedy build on dists (D, M, M); counted, candidate (M,) bool."""
+def greedy(dists, k, allowed, tie):
+    """(k,) the greedy build on dists (D, M, M) among the allowed samples (M,) bool, which it also counts."""
     n_d, m = dists.shape[0], dists.shape[1]
     chosen = np.empty(k, np.int64)
-    taken = ~candidate
+    free = allowed.copy()  # the allowed samples not chosen yet
     total = np.zeros(m)
     for d in range(n_d):
         for i in range(m):
-            if counted[i]:
+            if allowed[i]:
                 row = dists[d, i]
                 for c in range(m):
                     total[c] += row[c]
-    best = first_near_min(total, ~taken, tie)
-    chosen[0], taken[best] = best, True
+    best = first_near_min(total, free, tie)
+    chosen[0], free[best] = best, False
     nearest = np.empty((n_d, m))
     gain = np.zeros(m)  # what adding each candidate saves
     for d in range(n_d):
         for i in range(m):
             nearest[d, i] = dists[d, best, i]
-            if counted[i]:
+            if allowed[i]:
                 row, near = dists[d, i], nearest[d, i]
                 for c in range(m):
                     if row[c] < near:
                         gain[c] += near - row[c]
     for j in range(1, k):
-        best = first_near_max(gain, ~taken, tie)
-        chosen[j], taken[best] = best, True
+        best = first_near_max(gain, free, tie)
+        chosen[j], free[best] = best, False
         for d in range(n_d):  # the gains lose what the samples now nearest to best contributed
             for i in range(m):
                 new = dists[d, best, i]
                 old = nearest[d, i]
                 if new < old:
                     nearest[d, i] = new
-                    if counted[i]:
+                    if allowed[i]:
                         row = dists[d, i]
                         for c in range(m):
                             if row[c] < old:
@@ -106,35 +106,34 @@ def greedy(dists, k, counted, candidate, tie):
 
 
 @njit(cache=True)
-def swaps(dists, chosen, counted, candidate, passes, tolerance, tie):
-    """chosen (K,) after at most ``passes`` swap passes (in place, and returned)."""
+def swaps(dists, chosen, allowed, passes, tolerance, tie):
+    """chosen (K,) after at most ``passes`` swap passes among the allowed samples (in place, and returned)."""
     n_d, m, k = dists.shape[0], dists.shape[1], len(chosen)
     n1, n2 = np.empty((n_d, m)), np.empty((n_d, m))
     slot = np.empty((n_d, m), np.int64)
     added, cost = np.empty(m), np.empty(m)
-    taken = np.zeros(m, np.bool_)
+    free = allowed.copy()  # the allowed samples not chosen: the candidates of every slot
+    free[chosen] = False
     for _ in range(passes):
         changed = False
         nearest_two(dists, chosen, n1, slot, n2)
-        with_nearest(dists, n1, counted, added)
+        with_nearest(dists, n1, allowed, added)
         for s in range(k):
             cost[:] = added
             for d in range(n_d):  # the samples nearest to slot s fall back to their second nearest
                 for i in range(m):
-                    if counted[i] and slot[d, i] == s:
+                    if allowed[i] and slot[d, i] == s:
                         row, first, second = dists[d, i], n1[d, i], n2[d, i]
                         for c in range(m):
                             cost[c] += min(second, row[c]) - min(first, row[c])
             current = cost[chosen[s]]
-            taken[:] = False
-            for j in range(k):
-                taken[chosen[j]] = True
-            best = first_near_min(cost, candidate & ~taken, tie)
+            best = first_near_min(cost, free, tie)
             if best >= 0 and cost[best] < current * (1.0 - tolerance):
+                free[chosen[s]], free[best] = True, False
                 chosen[s] = best
                 changed = True
                 nearest_two(dists, chosen, n1, slot, n2)
-                with_nearest(dists, n1, counted, added)
+                with_nearest(dists, n1, allowed, added)
         if not changed:
             break
     return chosen
@@ -145,9 +144,9 @@ def choose_all(dists, k, allowed, swap, passes, tolerance, tie):
     """(A, k): each agent's greedy build on dists (A, D, M, M) among allowed (A, M), then its swaps if ``swap``."""
     out = np.empty((dists.shape[0], k), np.int64)
     for a in range(dists.shape[0]):
-        chosen = greedy(dists[a], k, allowed[a], allowed[a], tie)
+        chosen = greedy(dists[a], k, allowed[a], tie)
         if swap:
-            chosen = swaps(dists[a], chosen, allowed[a], allowed[a], passes, tolerance, tie)
+            chosen = swaps(dists[a], chosen, allowed[a], passes, tolerance, tie)
         out[a] = chosen
     return out
 

@@ -6,7 +6,7 @@ chosen sample, summed over the counted samples. Two steps, compiled with numba (
 which is what numpy and torch do worst: a request's agents cost a few microseconds each instead of a few hundred
 numpy calls each):
 
-- the greedy build: start from the sample with the least total distance to the counted ones, then repeatedly
+- the greedy build: start from the sample with the least total distance to the allowed ones, then repeatedly
   add the sample that lowers the objective most (a facility-location objective, so within 1 - 1/e of its best).
   Incremental: adding a sample changes the gain of every candidate only through the samples it is now nearest
   to, so only their rows are read again.
@@ -15,8 +15,8 @@ numpy calls each):
   chosen distance kept, the objective of every swap of one slot is a sum over the rows of the samples nearest
   to that slot, so a pass reads each row about once, plus once more after each swap.
 
-Samples can be left out of the objective (``counted``) and out of the candidates (``candidate``), which is how
-the "-feasible" methods choose among feasible samples only. Float64 throughout; candidates within TIE_TOLERANCE
+Samples can be left out (``allowed``): they are then neither candidates nor counted in the objective, which is
+how the "-feasible" methods choose among feasible samples only. Float64 throughout; candidates within TIE_TOLERANCE
 of the best are tied, and ties go to the lowest index.
 The distance matrices are symmetric (``ade_fde_distances``, of a set to itself), so rows stand for columns.
 """

@@ -67,11 +67,10 @@ def method_named(setting: str) -> str:
 
 
 def _steps(traj: np.ndarray, method: str) -> torch.Tensor:
-    """What a method measures distance on, as (S, M, D) float64: greedy-ade, greedy-ade-fde and swap-ade-fde the
-    T positions (T, M, 2)
-    (greedy-ade's distance is the mean over them), k-means-endpoint the final one (1, M, 2), the rest the
-    whole flattened trajectory (1, M, 2T)."""
-    if method in ("greedy-ade", *ADE_FDE):
+    """What a method other than the ADE_FDE ones measures distance on, as (S, M, D) float64: greedy-ade the T
+    positions (T, M, 2) (its distance is the mean over them), k-means-endpoint the final one (1, M, 2), the rest
+    the whole flattened trajectory (1, M, 2T)."""
+    if method == "greedy-ade":
         x = traj.transpose(1, 0, 2)
     elif method == "k-means-endpoint":
         x = traj[None, :, -1]
@@ -83,20 +82,17 @@ def _steps(traj: np.ndarray, method: str) -> torch.Tensor:
 def distances(traj: np.ndarray, method: str, to: np.ndarray | None = None) -> np.ndarray:
     """A method's distances (M, N) from every trajectory (M, T, 2) to those indexed by ``to`` (N,; all: M).
 
-    Torch's kernel, not numpy's: it keeps to the process's torch threads (numpy's BLAS spins its own and
+    The ADE_FDE methods' is ADE + FDE (``model.facility_location.ade_fde_distances``, what they choose on). The
+    others': torch's kernel, not numpy's: it keeps to the process's torch threads (numpy's BLAS spins its own and
     stalls on a busy machine), in the direct form, not the Gram matrix, so equal samples are at exactly 0.
     """
-    ade, fde = _step_distances(traj, method, to)
-    return ade if fde is None else ade + fde
-
-
-def _step_distances(traj: np.ndarray, method: str,
-                    to: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """The mean over a method's steps of the distances (M, N), and for the ADE_FDE methods also the final step's."""
+    if method in ADE_FDE:
+        both = ade_fde_distances(traj[None])[0]
+        summed = both[0] + both[1]
+        return summed if to is None else summed[:, np.asarray(to)]
     x = _steps(traj, method)
     y = x if to is None else x[:, torch.from_numpy(np.asarray(to))]
-    per_step = torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist")
-    return per_step.mean(0).numpy(), per_step[-1].numpy() if method in ADE_FDE else None
+    return torch.cdist(x, y, compute_mode="donot_use_mm_for_euclid_dist").mean(0).numpy()
 
 
 def _farthest_points(dist: np.ndarray, k: int) -> np.ndarray:
