@@ -77,7 +77,8 @@ class ModelService:
         requests = [SceneRequest(histories=[history], num_samples=2, num_tokens=self.spec.default_tokens,
                                  guidance_scale=1.0 if e in self.spec.guidable_engines else 0.0, seed=0,
                                  contexts=ctx, engine=e) for e in engines]
-        # and a draw, so that the representatives' compiled kernels are compiled (or read from numba's cache) now
+        # and a draw, so that the compiled kernels (the representatives' and the feasibility check's, which every
+        # forecast reads) are compiled or read from numba's cache now
         requests.append(replace(requests[0], draw=4))
         if self.settings.warmup:
             for request in requests:

@@ -23,6 +23,7 @@ import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -104,14 +105,37 @@ def feasibility_hard(field: ReachField, history: torch.Tensor, future: torch.Ten
     """Share of passing transitions, (B,) in [0, 1]; history (B, H, 2), future (B, tau*C, 2).
 
     Includes the history -> first chunk transition (see the module docstring, item 2). Points after
-    the last whole chunk are not checked; with no whole chunk the result is 1.
+    the last whole chunk are not checked; with no whole chunk the result is 1. On the CPU the values come
+    from the compiled kernel (``model.reach.feasibility_kernel``: ``transition_values``' to rounding, in a
+    fraction of the time); elsewhere from ``transition_values``.
     """
     if future.shape[1] < chunk_steps:  # no whole token: nothing to check
         return history.new_ones(history.shape[0])
     with torch.no_grad():
-        v, valid = transition_values(field, history, future, set_index, chunk_steps, history_lengths)
-        passed = ((v <= 0) | ~valid).all(dim=2)
-        return passed.float().mean(dim=1)
+        if history.device.type != "cpu":
+            v, valid = transition_values(field, history, future, set_index, chunk_steps, history_lengths)
+            return ((v <= 0) | ~valid).all(dim=2).float().mean(dim=1)
+        tau = future.shape[1] // chunk_steps
+        lengths = (torch.full((history.shape[0],), history.shape[1]) if history_lengths is None
+                   else history_lengths)
+        grids = (field.values.reshape(-1).numpy(), np.array(field.values.shape[3:], np.int64), field.v_max.numpy(),
+                 field.speed_tol.numpy(), field.radius.numpy(), field.extent.numpy(), field.n_v0, field.slices,
+                 field.dt)
+        v, valid = _kernel().transition_values(history.float().numpy(), future.float().numpy(),
+                                               lengths.long().numpy(), set_index.long().numpy(), tau, chunk_steps,
+                                               *grids)
+        passed = ((v <= 0) | ~valid).all(axis=2).sum(axis=1)
+        # float32 as torch's mean of the passes: the shares served are the same numbers.
+        return torch.from_numpy(passed.astype(np.float32) / np.float32(tau))
+
+
+@functools.cache
+def _kernel():
+    """``model.reach.feasibility_kernel``: numba is imported, and the kernel compiled or read from its cache, on
+    first use."""
+    from model.reach import feasibility_kernel
+
+    return feasibility_kernel
 
 
 def soft_log_feasibility(field: ReachField, history: torch.Tensor, future: torch.Tensor,

@@ -128,3 +128,43 @@ def test_hook_matches_autograd_and_leaves_no_graph(field):
     torch.testing.assert_close(g_nograd, 2.5 * ref.grad)
     torch.testing.assert_close(g_inf, g_nograd)
     assert g_nograd.grad_fn is None and a.grad is None
+
+
+def test_the_compiled_check_reads_the_values_torch_computes(field):
+    """The compiled kernel behind ``feasibility_hard`` gives ``transition_values``' values to float rounding, on
+    walks of every speed and set, padded and short histories, still points and U-turns, and every token count."""
+    from model.reach.guidance import _kernel
+
+    gen = torch.Generator().manual_seed(0)
+    b, keep = 300, 8
+    steps = torch.randn(b, keep + 3 * CHUNK, 2, generator=gen) * 0.3 + torch.tensor([0.4, 0.0])
+    steps[::7] *= 0.0  # people who stand still
+    steps[1::7, keep:] *= -1.0  # and who turn back
+    steps *= torch.rand(b, 1, 1, generator=gen) * 3.0  # from a stroll to a run
+    pts = torch.cumsum(steps, 1) + torch.randn(b, 1, 2, generator=gen) * 5.0
+    lengths = torch.randint(1, keep + 1, (b,), generator=gen)
+    first = keep - lengths
+    hist = pts[:, :keep].clone()
+    for i in range(b):  # left padding with the first real point, as the runtime pads
+        hist[i, : first[i]] = hist[i, first[i]]
+    sets = select_sets(field, hist, 0.3, lengths)
+    checked = 0
+    for tau in (1, 2, 3):
+        fut = pts[:, keep:keep + tau * CHUNK]
+        v_ref, valid_ref = transition_values(field, hist, fut, sets, CHUNK, lengths)
+        grids = (field.values.reshape(-1).numpy(), torch.tensor(field.values.shape[3:]).numpy(), field.v_max.numpy(),
+                 field.speed_tol.numpy(), field.radius.numpy(), field.extent.numpy(), field.n_v0, field.slices,
+                 field.dt)
+        v, valid = _kernel().transition_values(hist.numpy(), fut.numpy(), lengths.numpy(), sets.numpy(), tau, CHUNK,
+                                               *grids)
+        assert (valid == valid_ref.numpy()).all()
+        assert abs(v - v_ref.double().numpy())[valid].max() < 1e-5
+        near_boundary = (abs(v_ref.double().numpy()) < 1e-5) & valid
+        expected = ((v_ref <= 0) | ~valid_ref).all(2).float().mean(1)
+        got = feasibility_hard(field, hist, fut, sets, CHUNK, lengths)
+        assert got.dtype == torch.float32
+        sure = ~near_boundary.any((1, 2))
+        assert torch.equal(got[sure], expected[sure])
+        assert 0.0 < expected.mean() < 1.0  # both outcomes occur
+        checked += int(sure.sum())
+    assert checked > 800
