@@ -37,11 +37,13 @@ def start_frame(points: np.ndarray, geo: ChunkGeometry) -> tuple[np.ndarray, np.
 
 def _advance(chunk_world: np.ndarray, heading: np.ndarray, geo: ChunkGeometry):
     """Frame after a decoded chunk (B, c, 2), keeping ``heading`` across stationary steps."""
-    disp = np.diff(chunk_world, axis=1)
-    head = heading.copy()
-    for t in range(disp.shape[1]):
-        moving = np.hypot(disp[:, t, 0], disp[:, t, 1]) >= geo.min_step
-        head = np.where(moving, np.arctan2(disp[:, t, 1], disp[:, t, 0]), head)
+    disp = np.diff(chunk_world, axis=1)  # (B, c, 2)
+    moving = np.hypot(disp[..., 0], disp[..., 1]) >= geo.min_step
+    # The heading of each row's last moving step (every step's at once: the same numbers as stepping through them),
+    # or the one it came with where none moved.
+    last = disp.shape[1] - 1 - np.argmax(moving[:, ::-1], axis=1)
+    step = disp[np.arange(len(disp)), last]
+    head = np.where(moving.any(axis=1), np.arctan2(step[:, 1], step[:, 0]), heading)
     return chunk_world[:, -1, :].copy(), head, np.maximum(last_step_length(chunk_world), geo.scale_floor)
 
 
@@ -164,8 +166,15 @@ def _best_per_item(sq: np.ndarray, cost: np.ndarray, scale_sq: np.ndarray, n: in
     width = min(beam, sq.shape[1])
     if width >= sq.shape[1]:
         top = np.tile(np.arange(sq.shape[1]), (sq.shape[0], 1))
-    elif width == 1:  # the greedy search (the set engine's beam): a row's minimum, without a selection's sort
+    elif width == 1:  # the greedy search: a row's minimum, without a selection's sort
         top = sq.argmin(1)[:, None]
+    elif width == 2:  # the set engine's beam: a row's minimum, then the minimum of the rest (two passes, no sort)
+        rows = np.arange(sq.shape[0])
+        first = sq.argmin(1)
+        low = sq[rows, first]
+        sq[rows, first] = np.inf
+        top = np.stack([first, sq.argmin(1)], 1)
+        sq[rows, first] = low
     elif sq.size > SMALL_SEARCH:  # torch's top-k: a partial selection numpy's argpartition does several times slower
         top = torch.topk(torch.from_numpy(sq), width, dim=1, largest=False, sorted=True).indices.numpy()
     else:  # below it, a torch call costs more than the selection itself
