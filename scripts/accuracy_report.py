@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import os
-import platform
 import shlex
 import textwrap
 from collections.abc import Callable
@@ -18,6 +16,7 @@ import torch
 from provenance import commit
 
 from model.evaluate import EvalSpec, forecast_instants, scene_instants
+from model.host import machine_summary
 
 EXAMPLES_PER_SCENE = 2  # example windows per scene in the figure
 EXAMPLE_POOL = 40  # examples: the windows with the largest true displacement in the first this many instants
@@ -134,8 +133,7 @@ def _scene_matrix(report: Report, steps: int) -> str:
 
 
 def _machine() -> str:
-    mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return (f"{platform.machine()} CPU sandbox, {os.cpu_count()} cores, {mem:.0f} GB, shared with other jobs "
+    return (f"{machine_summary()}, shared with other jobs "
             f"(torch {torch.__version__}, {torch.get_num_threads()} threads)")
 
 

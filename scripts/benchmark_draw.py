@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import sys
 import time
@@ -29,6 +28,7 @@ import torch
 
 from model.config import SELECTIONS
 from model.forecaster import SceneRequest, load_forecaster
+from model.host import machine_summary
 
 RESULTS = Path(__file__).resolve().parent / "results"
 K = 20
@@ -72,7 +72,7 @@ def main() -> int:
     med = {f"A={a}|M={m}": float(np.median(t)) for (a, m), t in times.items()}
     meta = {"command": shlex.join(["python", *sys.argv]), "commit": provenance.commit(),
             "checkpoint_sha256": fc.info.checkpoint_sha256[:16], "selection": fc.info.selection,
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {args.threads} torch threads, load average "
+            "machine": f"{machine_summary()}, {args.threads} torch threads, load average "
                        f"{load:.1f} at the start", "guidance_scale": scale,
             "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "seconds": round(time.time() - started)}
     out = Path(args.out_dir)

@@ -24,7 +24,6 @@ import argparse
 import datetime
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -192,14 +191,9 @@ def top_ops(checkpoint: str | None, agents: int, calls: int = 3) -> str:
 
 
 def machine() -> str:
-    try:
-        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
-    except (OSError, subprocess.TimeoutExpired):
-        lscpu = ""
-    info = dict(line.split(":", 1) for line in lscpu.splitlines() if ":" in line)
-    cpu = info.get("Model name", "").strip() or platform.processor()
-    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2 ** 30
-    return (f"{cpu}, {len(os.sched_getaffinity(0))} cores, {memory:.0f} GiB, torch {torch.__version__} "
+    from model.host import machine_summary  # here, not at import: the --baseline-src child may run an older model
+
+    return (f"{machine_summary()}, torch {torch.__version__} "
             f"(CPU capability {torch.backends.cpu.get_cpu_capability()})")
 
 

@@ -12,6 +12,8 @@ import platform
 import subprocess
 from pathlib import Path
 
+from model.host import cores, cpu_model, memory_gib
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -24,13 +26,8 @@ def commit() -> str:
 
 def machine() -> dict:
     """This machine in words (cores, memory, CPU model), the Python version, our niceness and the load average."""
-    with open("/proc/meminfo", encoding="ascii") as handle:
-        mem_gb = int(handle.readline().split()[1]) / 1024**2
-    with open("/proc/cpuinfo", encoding="utf-8") as handle:
-        cpu = next((line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")),
-                   platform.processor())
-    return {"description": f"{os.cpu_count()}-core {platform.machine()} CPU, {mem_gb:.0f} GB",
-            "cpu": cpu, "python": platform.python_version(), "niceness": os.nice(0),
+    return {"description": f"{cores()}-core {platform.machine()} CPU, {memory_gib():.0f} GB", "cpu": cpu_model(),
+            "python": platform.python_version(), "niceness": os.nice(0),
             "load_average_at_start": [round(x, 2) for x in os.getloadavg()]}
 
 

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from model.cli.help import DefaultsHelpFormatter
+from model.host import machine_summary
 
 SCENE_CHOICES = ("eth", "hotel", "univ", "zara1", "zara2", "all")
 
@@ -159,7 +160,7 @@ def run_unseen(args: argparse.Namespace) -> int:
     result["run"] = {"command": shlex.join(["reachcast", *getattr(args, "argv", ["eval", "--unseen"])]),
                      "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                      "seconds": round(time.time() - started), "torch_threads": torch.get_num_threads(),
-                     "machine": _machine()}
+                     "machine": machine_summary()}
     table = unseen_markdown(result)
     print(table)
     if args.out:
@@ -169,20 +170,6 @@ def run_unseen(args: argparse.Namespace) -> int:
         out.with_suffix(".md").write_text(table + "\n")
         print(f"results written to {out} and {out.with_suffix('.md')}")
     return 0
-
-
-def _machine() -> str:
-    """The CPU and its core count, for the results' header."""
-    import os
-    import platform
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo", encoding="utf-8")
-                   if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} cores"
 
 
 def _pair(a: float | None, b: float | None, digits: int = 2) -> str:
