@@ -1,13 +1,27 @@
-"""This machine in the words every results header uses: its CPU model, cores and memory.
+"""This machine and this checkout in the words every results header uses: its CPU model, cores, memory and commit.
 
-One place, so that the eval command's tables and the benchmarks' files name a machine alike (the scripts import
-it from here: ``model`` never imports ``scripts``).
+One place, so that the eval command's tables and the benchmarks' files name a machine and a commit alike (the
+scripts import it from here: ``model`` never imports ``scripts``).
 """
 
 from __future__ import annotations
 
 import os
 import platform
+import subprocess
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]  # the checkout this package runs from (a wheel has no git)
+
+
+def source_commit(repo: Path = REPO) -> str:
+    """The short HEAD commit of the checkout at ``repo`` (this package's), or "unknown" outside a git checkout."""
+    try:
+        run = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=repo, capture_output=True, text=True,
+                             check=False, timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return run.stdout.strip() or "unknown"
 
 
 def cpu_model() -> str:

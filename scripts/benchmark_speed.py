@@ -287,8 +287,9 @@ def main() -> None:
     def median(who: str) -> dict[str, float]:
         return {k: float(np.median([r[who][k] for r in reps])) for k in reps[0][who]}
 
-    commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
+    from model.host import source_commit  # here, not at import: the --baseline-src child may run an older model
+
+    commit = source_commit(here)
     res = {"peer_ms": median("peer"), "ours_ms": median("ours"), "repetitions": reps,
            "baseline_ms": median("baseline") if args.baseline_src else None,
            "http_ms": median("http") if args.http else None,

@@ -9,19 +9,16 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
-import subprocess
 from pathlib import Path
 
-from model.host import cores, cpu_model, memory_gib
+from model.host import cores, cpu_model, memory_gib, source_commit
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def commit() -> str:
     """This checkout's short HEAD commit, or "unknown" outside a git checkout."""
-    run = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                         check=False)
-    return run.stdout.strip() or "unknown"
+    return source_commit(REPO)
 
 
 def machine() -> dict:

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from model.cli.help import DefaultsHelpFormatter
-from model.host import machine_summary
+from model.host import machine_summary, source_commit
 
 SCENE_CHOICES = ("eth", "hotel", "univ", "zara1", "zara2", "all")
 
@@ -160,7 +160,7 @@ def run_unseen(args: argparse.Namespace) -> int:
     result["run"] = {"command": shlex.join(["reachcast", *getattr(args, "argv", ["eval", "--unseen"])]),
                      "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
                      "seconds": round(time.time() - started), "torch_threads": torch.get_num_threads(),
-                     "machine": machine_summary()}
+                     "machine": machine_summary(), "commit": source_commit()}
     table = unseen_markdown(result)
     print(table)
     if args.out:

@@ -97,6 +97,12 @@ def test_the_table_has_one_row_per_set_and_request_and_consistent_columns(result
         for kind in payload["kinds"]:
             assert f"| {name} (" in table and f"| {kind} |" in table
     assert table.count("| mean of 3 sets |") == len(payload["kinds"])
+    # the header names the machine and the commit measured (a results file says where it came from)
+    from model.host import machine_summary, source_commit
+
+    header = table.splitlines()[0]
+    assert payload["run"]["commit"] == source_commit() and f"commit {source_commit()}" in header
+    assert f"machine {machine_summary()}" in header
 
 
 def test_a_missing_set_is_skipped_saying_where_it_was_looked_for(tmp_path, result):

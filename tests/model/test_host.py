@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import os
 import re
+import subprocess
 
-from model.host import cores, cpu_model, machine_summary, memory_gib
+from model.host import REPO, cores, cpu_model, machine_summary, memory_gib, source_commit
 
 
 def test_the_machine_is_named_by_its_cpu_cores_and_memory():
@@ -15,3 +16,9 @@ def test_the_machine_is_named_by_its_cpu_cores_and_memory():
     summary = machine_summary()
     assert summary.startswith(cpu_model())
     assert re.search(rf", {cores()} cores, \d+ GiB$", summary)
+
+
+def test_the_commit_is_the_checkouts_head_and_unknown_outside_git(tmp_path):
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
+    assert source_commit() == (head.strip() or "unknown")
+    assert source_commit(tmp_path) == "unknown"  # a directory that is no checkout (a wheel's site-packages)
